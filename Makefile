@@ -1,0 +1,41 @@
+# Two user-facing commands: `make demo` and `make test`. Both set up first (idempotent).
+VENV ?= .venv
+PY := $(VENV)/bin/python
+PIP := $(VENV)/bin/pip
+STAMP := $(VENV)/.cloudaug-installed
+DEMO_OUT ?= demo_out
+
+.PHONY: setup demo test test-slow bench clean
+
+setup: $(STAMP)
+
+$(STAMP): pyproject.toml
+	@# open3d needs libusb-1.0 from Debian
+	@if ! ldconfig -p | grep -q libusb-1.0.so.0; then \
+		echo "installing libusb-1.0-0 (needed by open3d)"; \
+		(apt-get install -y -q libusb-1.0-0 || (apt-get update -q && apt-get install -y -q libusb-1.0-0)); \
+	fi
+	@test -x $(PY) || python3 -m venv $(VENV)
+	@# the CPU torch build lies on disk; any other torch request may pull a multi-GB CUDA build
+	@$(PY) -c "import torch" 2>/dev/null || $(PIP) install -q torch==2.13.0
+	$(PIP) install -q -e '.[test]'
+	@touch $(STAMP)
+
+demo: setup
+	rm -rf $(DEMO_OUT)
+	$(VENV)/bin/cloudaug generate datasets/sample --out $(DEMO_OUT)/sample.zarr --poses datasets/sample/gt/poses.txt --depth datasets/sample/gt/depth
+	$(VENV)/bin/cloudaug inspect $(DEMO_OUT)/sample.zarr
+	$(VENV)/bin/cloudaug show $(DEMO_OUT)/sample.zarr --out $(DEMO_OUT)/sample.png
+	@echo "demo: dataset in $(DEMO_OUT)/sample.zarr, figure in $(DEMO_OUT)/sample.png"
+
+test: setup
+	$(PY) -m pytest -m "not slow" -q
+
+test-slow: setup
+	$(PY) -m pytest -m slow -q
+
+bench: setup
+	@for b in benchmarks/bench_*.py; do echo "== $$b"; $(PY) $$b || exit 1; done
+
+clean:
+	rm -rf $(DEMO_OUT) .pytest_cache
