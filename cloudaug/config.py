@@ -53,6 +53,9 @@ class TrajectoriesConfig:
     max_prior_frames: int = 30  # how far back to reach at most
     prior_stride: int = 1       # use every k-th preceding frame
     min_prior_distance: float = 0.0  # m; skip priors closer than this along the path
+    # reach back reach_factor * |s| / tan(hfov/2) + reach_margin_m of path (see augment.py)
+    reach_factor: float = 1.5
+    reach_margin_m: float = 1.0
 
     def offset_list(self) -> list[float]:
         if self.offsets is not None:

@@ -1,0 +1,151 @@
+"""The trajectory synthesizer (paper Sections II-C, II-D).
+
+For a base frame B and a relative rigid motion T_BC (default: lateral shift T_x(s)), it
+builds the cloud that the synthetic camera C = T_B · T_BC would see:
+
+1. align preceding frames A into B with T_BA = T_B⁻¹ · T_A;
+2. fill in: add their points according to the mode
+   - ``missing`` (paper): only prior points whose projection falls outside B's image,
+   - ``all``: every prior point,
+   - ``none``: no prior points (shift only),
+   - ``visible`` (beyond the paper): prior points B could not see (outside its image, or
+     hidden behind B's depth map), then drop every point that B's dense surface
+     re-projected into C would occlude;
+3. move into C with T_CB = T_BC⁻¹, keep points inside C's image within max_depth;
+4. resample to exactly N points.
+
+How far back to reach depends on the motion: for a lateral shift s the strip of width |s|
+at C's image border was seen by frames about |s| / tan(hfov/2) behind B on a straight
+road; `reach_factor` and `reach_margin_m` widen that for bends.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from cloudaug.clouds import resample
+from cloudaug.config import CloudsConfig, TrajectoriesConfig
+from cloudaug.geometry import (Camera, T_x, backproject, in_image, project, relative_pose,
+                               se3_inverse, transform_points)
+from cloudaug.labels import path_arclength
+
+
+def lateral_motions(offsets: list[float] | np.ndarray) -> np.ndarray:
+    """(K, 4, 4) relative motions T_BC = T_x(s) for each lateral offset s."""
+    return np.stack([T_x(s) for s in offsets]) if len(offsets) else np.zeros((0, 4, 4))
+
+
+def half_hfov(cam: Camera) -> float:
+    """The smaller of the left and right horizontal half-angles of view (rad)."""
+    return float(min(np.arctan2(cam.cx + 0.5, cam.fx), np.arctan2(cam.width - 0.5 - cam.cx, cam.fx)))
+
+
+def reach_distance(T_bc: np.ndarray, cam: Camera, cfg: TrajectoriesConfig) -> float:
+    """Path distance (m) behind B from which prior frames are used for motion T_BC."""
+    lateral = float(np.hypot(T_bc[0, 3], T_bc[1, 3]))
+    if lateral < 1e-9 and np.allclose(T_bc[:3, :3], np.eye(3)):
+        return 0.0
+    return cfg.reach_factor * lateral / np.tan(half_hfov(cam)) + cfg.reach_margin_m
+
+
+def select_priors(arclen: np.ndarray, b: int, reach_m: float, cfg: TrajectoriesConfig) -> np.ndarray:
+    """Indices of preceding frames within `reach_m` of path length behind b, nearest first."""
+    if reach_m <= 0 or b == 0:
+        return np.zeros(0, dtype=np.int64)
+    cand = np.arange(b - 1, max(-1, b - 1 - cfg.max_prior_frames * cfg.prior_stride), -cfg.prior_stride)
+    dist = arclen[b] - arclen[cand]
+    keep = (dist <= reach_m) & (dist >= cfg.min_prior_distance)
+    return cand[keep]
+
+
+@dataclass
+class Drive:
+    """What the synthesizer reads: per-frame edge clouds in their own camera frames, poses,
+    the camera, and (for the ``visible`` mode) the dense depth maps."""
+
+    clouds: list[np.ndarray]
+    T_wc: np.ndarray
+    camera: Camera
+    depth: np.ndarray | None = None
+
+    def __post_init__(self) -> None:
+        self.arclen = path_arclength(self.T_wc)
+
+
+def _prior_points(drive: Drive, b: int, a: int, mode: str, cam: Camera) -> np.ndarray:
+    """Points of prior frame a, in B's frame, that the fill-in mode adds."""
+    Q = transform_points(relative_pose(drive.T_wc[b], drive.T_wc[a]), drive.clouds[a])
+    if mode == "all":
+        return Q
+    uv, z = project(Q, cam.K)
+    inside = in_image(uv, cam.width, cam.height) & (z > 0)
+    if mode == "missing":
+        return Q[~inside]
+    # visible: also points inside B's image that lie behind B's depth there (hidden from B)
+    hidden = np.zeros(len(Q), bool)
+    if drive.depth is not None and inside.any():
+        ui = np.rint(uv[inside, 0]).astype(np.int64)
+        vi = np.rint(uv[inside, 1]).astype(np.int64)
+        zb = drive.depth[b][vi, ui]
+        hidden[inside] = (zb > 0) & (z[inside] > zb * (1 + VIS_REL_TOL) + VIS_ABS_TOL)
+    return Q[~inside | hidden]
+
+
+# Tolerances of the visibility reasoning: a point counts as occluded only when it lies
+# this far behind the surface in front of it (depth noise, forward-warp gaps).
+VIS_REL_TOL = 0.05
+VIS_ABS_TOL = 0.15
+VIS_CELL = 2  # z-buffer cell size in pixels: forward-warped surfaces leave 1-px holes
+
+
+def _zbuffer(points_c: np.ndarray, cam: Camera, cell: int = VIS_CELL) -> np.ndarray:
+    """Nearest z per (cell x cell) block of C's image from camera-frame points; inf = empty."""
+    gh, gw = -(-cam.height // cell), -(-cam.width // cell)
+    zbuf = np.full(gh * gw, np.inf)
+    uv, z = project(points_c, cam.K)
+    m = in_image(uv, cam.width, cam.height) & (z > 0)
+    if m.any():
+        gu = (np.rint(uv[m, 0]).astype(np.int64).clip(0, cam.width - 1)) // cell
+        gv = (np.rint(uv[m, 1]).astype(np.int64).clip(0, cam.height - 1)) // cell
+        np.minimum.at(zbuf, gv * gw + gu, z[m])
+    return zbuf.reshape(gh, gw)
+
+
+def _visible_in(points_c: np.ndarray, zbuf: np.ndarray, cam: Camera, cell: int = VIS_CELL) -> np.ndarray:
+    uv, z = project(points_c, cam.K)
+    gu = (np.rint(uv[:, 0]).astype(np.int64).clip(0, cam.width - 1)) // cell
+    gv = (np.rint(uv[:, 1]).astype(np.int64).clip(0, cam.height - 1)) // cell
+    front = zbuf[gv, gu]
+    return z <= front * (1 + VIS_REL_TOL) + VIS_ABS_TOL
+
+
+def synthesize_frame(drive: Drive, b: int, T_bc: np.ndarray, clouds_cfg: CloudsConfig,
+                     traj_cfg: TrajectoriesConfig, seed: int = 0) -> list[tuple[np.ndarray, int]]:
+    """Clouds seen from C_k = T_B · T_BC[k] for each motion k of base frame b.
+
+    Returns one (points (N, 3) float32 in C's frame, n_valid) per motion. Randomness comes
+    from (seed, b, k) alone, so frames can be processed in any order or in parallel.
+    """
+    cam, mode = drive.camera, traj_cfg.fill_in
+    reach = np.array([reach_distance(T, cam, traj_cfg) for T in T_bc])
+    priors = select_priors(drive.arclen, b, float(reach.max(initial=0.0)), traj_cfg) if mode != "none" else []
+    prior_pts = [(_prior_points(drive, b, a, mode, cam), drive.arclen[b] - drive.arclen[a]) for a in priors]
+    base = drive.clouds[b]
+    dense_b = None
+    if mode == "visible" and drive.depth is not None:
+        dense_b = backproject(drive.depth[b], cam, drive.depth[b] <= clouds_cfg.max_depth * 1.5)
+    out = []
+    for k, T in enumerate(T_bc):
+        parts = [base] + [Q for Q, dist in prior_pts if dist <= reach[k] and len(Q)]
+        P_b = np.concatenate(parts) if len(parts) > 1 else base
+        T_cb = se3_inverse(T)
+        P_c = transform_points(T_cb, P_b)
+        uv, z = project(P_c, cam.K)
+        keep = in_image(uv, cam.width, cam.height) & (z > 0) & (z <= clouds_cfg.max_depth)
+        P_c = P_c[keep]
+        if dense_b is not None and len(P_c):
+            P_c = P_c[_visible_in(P_c, _zbuffer(transform_points(T_cb, dense_b), cam), cam)]
+        rng = np.random.default_rng([seed, b, k])
+        out.append(resample(P_c, clouds_cfg.num_points, rng))
+    return out

@@ -1,0 +1,1 @@
+"""Input readers and writers: frames (video / folder), pose files, depth files, intrinsics."""

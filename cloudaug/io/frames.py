@@ -1,0 +1,191 @@
+"""Frames from a video file or a folder of images, resized, with intrinsics and timestamps.
+
+One `Sequence` comes out whatever the input kind; each input kind is one small reader.
+"""
+from __future__ import annotations
+
+import json
+import re
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from cloudaug import CloudaugError
+from cloudaug.config import FramesConfig
+from cloudaug.geometry import Camera
+
+VIDEO_EXTS = (".mp4", ".avi", ".mov", ".mkv")
+IMAGE_EXTS = (".png", ".jpg", ".jpeg")
+
+
+@dataclass
+class Sequence:
+    """A decoded drive: RGB frames at the stored size, their camera and timestamps."""
+
+    name: str
+    images: np.ndarray          # (F, H, W, 3) uint8 RGB
+    timestamps: np.ndarray      # (F,) float64 seconds
+    camera: Camera              # intrinsics for the stored size
+    source: Path
+    frame_names: list[str] = field(default_factory=list)
+    frame_indices: np.ndarray | None = None  # indices into the original input (after stride)
+
+    def __len__(self) -> int:
+        return len(self.images)
+
+
+def natural_key(name: str) -> list:
+    """Sort key so frame2.png < frame10.png."""
+    return [int(t) if t.isdigit() else t.lower() for t in re.split(r"(\d+)", name)]
+
+
+def read_intrinsics(path: Path) -> Camera:
+    """intrinsics.json: {"fx", "fy", "cx", "cy", "width", "height"} in pixels."""
+    try:
+        d = json.loads(Path(path).read_text())
+    except FileNotFoundError:
+        raise CloudaugError(f"{path}: intrinsics file not found") from None
+    except json.JSONDecodeError as e:
+        raise CloudaugError(f"{path}: not valid JSON ({e.msg} at line {e.lineno})") from None
+    if not isinstance(d, dict):
+        raise CloudaugError(f"{path}: expected a JSON object with fx, fy, cx, cy, width, height")
+    missing = [k for k in ("fx", "fy", "cx", "cy", "width", "height") if k not in d]
+    if missing:
+        raise CloudaugError(f"{path}: missing key(s) {', '.join(missing)}")
+    try:
+        cam = Camera.from_dict({k: float(d[k]) for k in ("fx", "fy", "cx", "cy", "width", "height")})
+    except (TypeError, ValueError):
+        raise CloudaugError(f"{path}: fx, fy, cx, cy, width, height must be numbers") from None
+    if cam.fx <= 0 or cam.fy <= 0 or cam.width <= 0 or cam.height <= 0:
+        raise CloudaugError(f"{path}: fx, fy, width and height must be positive")
+    return cam
+
+
+def write_intrinsics(path: Path, cam: Camera) -> None:
+    Path(path).write_text(json.dumps(cam.to_dict(), indent=2) + "\n")
+
+
+def list_frame_files(folder: Path) -> list[Path]:
+    files = [p for p in folder.iterdir() if p.is_file() and p.suffix.lower() in IMAGE_EXTS]
+    return sorted(files, key=lambda p: natural_key(p.name))
+
+
+def frames_folder(path: Path) -> Path:
+    """The folder holding the frame images: `path/frames/` if present, else `path` itself."""
+    sub = path / "frames"
+    return sub if sub.is_dir() else path
+
+
+def _resize(img: np.ndarray, width: int, height: int) -> np.ndarray:
+    if img.shape[1] == width and img.shape[0] == height:
+        return img
+    interp = cv2.INTER_AREA if img.shape[1] > width else cv2.INTER_LINEAR
+    return cv2.resize(img, (width, height), interpolation=interp)
+
+
+def _native_camera(root: Path, native_w: int, native_h: int, cfg: FramesConfig, what: Path) -> Camera:
+    """Camera at the input's native size: intrinsics.json, else --fov, else an error."""
+    ij = root / "intrinsics.json"
+    if ij.is_file():
+        cam = read_intrinsics(ij)
+        if (cam.width, cam.height) != (native_w, native_h):
+            # intrinsics given for another size: scale them to the native frames
+            cam = cam.scaled(native_w, native_h)
+        return cam
+    if cfg.fov_deg is not None:
+        return Camera.from_fov(native_w, native_h, cfg.fov_deg)
+    raise CloudaugError(f"{what}: no intrinsics.json beside the frames and no --fov given; "
+                        "pass --fov DEGREES (horizontal field of view) or add intrinsics.json")
+
+
+def _read_timestamps(root: Path, n: int, fps: float | None) -> np.ndarray:
+    ts_file = root / "timestamps.txt"
+    if ts_file.is_file():
+        try:
+            ts = np.loadtxt(ts_file, dtype=np.float64, ndmin=1)
+        except ValueError as e:
+            raise CloudaugError(f"{ts_file}: cannot read timestamps ({e})") from None
+        if ts.ndim != 1 or len(ts) != n:
+            raise CloudaugError(f"{ts_file}: {len(ts)} timestamps for {n} frames")
+        return ts
+    return np.arange(n, dtype=np.float64) / float(fps or 10.0)
+
+
+def load_folder(path: Path, cfg: FramesConfig) -> Sequence:
+    folder = frames_folder(path)
+    files = list_frame_files(folder)
+    if not files:
+        raise CloudaugError(f"{folder}: no frames found (expected .png or .jpg files)")
+    ts_all = _read_timestamps(path, len(files), cfg.fps)
+    idx = np.arange(len(files))[:: max(cfg.stride, 1)]
+    if cfg.max_frames is not None:
+        idx = idx[: cfg.max_frames]
+    if len(idx) < 2:
+        raise CloudaugError(f"{folder}: only {len(idx)} frame(s); at least 2 are needed")
+    first = cv2.imread(str(files[0]), cv2.IMREAD_COLOR)
+    if first is None:
+        raise CloudaugError(f"{files[0]}: cannot read image")
+    native_h, native_w = first.shape[:2]
+    cam = _native_camera(path, native_w, native_h, cfg, folder).scaled(cfg.width, cfg.height)
+    images = np.empty((len(idx), cfg.height, cfg.width, 3), np.uint8)
+    for j, i in enumerate(idx):
+        img = first if i == 0 else cv2.imread(str(files[i]), cv2.IMREAD_COLOR)
+        if img is None:
+            raise CloudaugError(f"{files[i]}: cannot read image")
+        if img.shape[:2] != (native_h, native_w):
+            raise CloudaugError(f"{files[i]}: size {img.shape[1]}x{img.shape[0]} differs from the first frame's "
+                                f"{native_w}x{native_h}")
+        images[j] = cv2.cvtColor(_resize(img, cfg.width, cfg.height), cv2.COLOR_BGR2RGB)
+    return Sequence(name=path.name, images=images, timestamps=ts_all[idx], camera=cam, source=path,
+                    frame_names=[files[i].name for i in idx], frame_indices=idx)
+
+
+def load_video(path: Path, cfg: FramesConfig) -> Sequence:
+    cap = cv2.VideoCapture(str(path))
+    if not cap.isOpened():
+        raise CloudaugError(f"{path}: cannot open video (unreadable or unsupported codec)")
+    fps = cap.get(cv2.CAP_PROP_FPS) or cfg.fps or 30.0
+    frames, stamps, native = [], [], None
+    i = 0
+    try:
+        while True:
+            ok, img = cap.read()
+            if not ok:
+                break
+            if i % max(cfg.stride, 1) == 0:
+                if native is None:
+                    native = img.shape[:2]
+                pos_ms = cap.get(cv2.CAP_PROP_POS_MSEC)
+                stamps.append(pos_ms / 1000.0 if pos_ms > 0 or i == 0 else i / fps)
+                frames.append(cv2.cvtColor(_resize(img, cfg.width, cfg.height), cv2.COLOR_BGR2RGB))
+                if cfg.max_frames is not None and len(frames) >= cfg.max_frames:
+                    break
+            i += 1
+    finally:
+        cap.release()
+    if len(frames) < 2:
+        raise CloudaugError(f"{path}: decoded {len(frames)} frame(s); at least 2 are needed "
+                            "(is the file a valid video?)")
+    native_h, native_w = native
+    cam = _native_camera(path.parent, native_w, native_h, cfg, path).scaled(cfg.width, cfg.height)
+    ts = np.asarray(stamps, np.float64)
+    if not np.all(np.diff(ts) > 0):  # some containers report no per-frame time
+        ts = np.arange(len(frames)) * max(cfg.stride, 1) / fps
+    return Sequence(name=path.stem, images=np.stack(frames), timestamps=ts, camera=cam, source=path,
+                    frame_names=[f"{path.name}#{k}" for k in range(len(frames))],
+                    frame_indices=np.arange(len(frames)) * max(cfg.stride, 1))
+
+
+def load_sequence(path: str | Path, cfg: FramesConfig | None = None) -> Sequence:
+    """Decode a video file or a folder of frames into a Sequence at cfg's size."""
+    cfg = cfg or FramesConfig()
+    path = Path(path)
+    if not path.exists():
+        raise CloudaugError(f"{path}: input not found")
+    if path.is_dir():
+        return load_folder(path, cfg)
+    if path.suffix.lower() in VIDEO_EXTS:
+        return load_video(path, cfg)
+    raise CloudaugError(f"{path}: not a video ({', '.join(VIDEO_EXTS)}) or a folder of frames")
