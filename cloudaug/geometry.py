@@ -96,19 +96,28 @@ class Camera:
 
     @staticmethod
     def from_fov(width: int, height: int, hfov_deg: float) -> "Camera":
-        """Square-pixel pinhole camera with the principal point at the image centre."""
+        """Square-pixel pinhole camera with the principal point at the image centre.
+
+        Pixel centres sit at integer coordinates, so the centre is ((W-1)/2, (H-1)/2) and
+        the image border lies W/2 pixels from it.
+        """
         if not 0.0 < hfov_deg < 180.0:
             raise ValueError(f"horizontal field of view must be in (0, 180) degrees, got {hfov_deg}")
         f = (width / 2.0) / np.tan(np.radians(hfov_deg) / 2.0)
-        K = np.array([[f, 0.0, width / 2.0], [0.0, f, height / 2.0], [0.0, 0.0, 1.0]])
+        K = np.array([[f, 0.0, (width - 1) / 2.0], [0.0, f, (height - 1) / 2.0], [0.0, 0.0, 1.0]])
         return Camera(K, int(width), int(height))
 
     def scaled(self, width: int, height: int) -> "Camera":
-        """The same camera for an image resized to (width, height)."""
+        """The same camera for an image resized to (width, height).
+
+        A resize maps pixel u to (u + 0.5)·s - 0.5 (pixel centres at integers).
+        """
         sx, sy = width / self.width, height / self.height
         K = self.K.copy()
-        K[0, :] *= sx
-        K[1, :] *= sy
+        K[0, 0] *= sx
+        K[1, 1] *= sy
+        K[0, 2] = (K[0, 2] + 0.5) * sx - 0.5
+        K[1, 2] = (K[1, 2] + 0.5) * sy - 0.5
         return Camera(K, int(width), int(height))
 
     def to_dict(self) -> dict:
