@@ -24,10 +24,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from cloudaug.clouds import resample
+from cloudaug.clouds import resample_indices
 from cloudaug.config import CloudsConfig, TrajectoriesConfig
 from cloudaug.geometry import (Camera, T_x, backproject, in_image, project, relative_pose,
-                               se3_inverse, transform_points)
+                               se3_inverse, transform_points, view_mask)
 from cloudaug.labels import path_arclength
 
 
@@ -78,17 +78,17 @@ def _prior_points(drive: Drive, b: int, a: int, mode: str, cam: Camera) -> np.nd
     Q = transform_points(relative_pose(drive.T_wc[b], drive.T_wc[a]), drive.clouds[a])
     if mode == "all":
         return Q
-    uv, z = project(Q, cam.K)
-    inside = in_image(uv, cam.width, cam.height) & (z > 0)
+    inside = view_mask(Q[:, 0], Q[:, 1], Q[:, 2], cam, margin=1e-3)  # border points count as inside
     if mode == "missing":
         return Q[~inside]
     # visible: also points inside B's image that lie behind B's depth there (hidden from B)
     hidden = np.zeros(len(Q), bool)
     if drive.depth is not None and inside.any():
-        ui = np.rint(uv[inside, 0]).astype(np.int64)
-        vi = np.rint(uv[inside, 1]).astype(np.int64)
+        uv, z = project(Q[inside], cam.K)
+        ui = np.rint(uv[:, 0]).astype(np.int64).clip(0, cam.width - 1)
+        vi = np.rint(uv[:, 1]).astype(np.int64).clip(0, cam.height - 1)
         zb = drive.depth[b][vi, ui]
-        hidden[inside] = (zb > 0) & (z[inside] > zb * (1 + VIS_REL_TOL) + VIS_ABS_TOL)
+        hidden[inside] = (zb > 0) & (z > zb * (1 + VIS_REL_TOL) + VIS_ABS_TOL)
     return Q[~inside | hidden]
 
 
@@ -130,22 +130,37 @@ def synthesize_frame(drive: Drive, b: int, T_bc: np.ndarray, clouds_cfg: CloudsC
     cam, mode = drive.camera, traj_cfg.fill_in
     reach = np.array([reach_distance(T, cam, traj_cfg) for T in T_bc])
     priors = select_priors(drive.arclen, b, float(reach.max(initial=0.0)), traj_cfg) if mode != "none" else []
-    prior_pts = [(_prior_points(drive, b, a, mode, cam), drive.arclen[b] - drive.arclen[a]) for a in priors]
-    base = drive.clouds[b]
+    # Base points first, then each prior's (nearest first): the points motion k uses are
+    # then a prefix of one array, since a larger reach only adds farther priors.
+    parts, dists = [drive.clouds[b]], [0.0]
+    for a in priors:
+        parts.append(_prior_points(drive, b, a, mode, cam))
+        dists.append(drive.arclen[b] - drive.arclen[a])
+    P_b = np.concatenate(parts) if len(parts) > 1 else parts[0]
+    ends = np.cumsum([len(p) for p in parts])
+    dists = np.asarray(dists)
     dense_b = None
     if mode == "visible" and drive.depth is not None:
         dense_b = backproject(drive.depth[b], cam, drive.depth[b] <= clouds_cfg.max_depth * 1.5)
     out = []
     for k, T in enumerate(T_bc):
-        parts = [base] + [Q for Q, dist in prior_pts if dist <= reach[k] and len(Q)]
-        P_b = np.concatenate(parts) if len(parts) > 1 else base
+        n_use = int(ends[np.searchsorted(dists, reach[k], side="right") - 1])
+        P = P_b[:n_use]
         T_cb = se3_inverse(T)
-        P_c = transform_points(T_cb, P_b)
-        uv, z = project(P_c, cam.K)
-        keep = in_image(uv, cam.width, cam.height) & (z > 0) & (z <= clouds_cfg.max_depth)
-        P_c = P_c[keep]
-        if dense_b is not None and len(P_c):
-            P_c = P_c[_visible_in(P_c, _zbuffer(transform_points(T_cb, dense_b), cam), cam)]
+        if np.array_equal(T_cb[:3, :3], np.eye(3)):   # pure translation: shift columns only
+            t = T_cb[:3, 3].astype(np.float32)
+            x, y, z = (P[:, i] + t[i] if t[i] != 0 else P[:, i] for i in range(3))
+        else:
+            x, y, z = transform_points(T_cb, P).T
+        idx = np.flatnonzero(view_mask(x, y, z, cam, clouds_cfg.max_depth))
+        if dense_b is not None and len(idx):
+            P_c = np.stack([x[idx], y[idx], z[idx]], axis=1)
+            idx = idx[_visible_in(P_c, _zbuffer(transform_points(T_cb, dense_b), cam), cam)]
         rng = np.random.default_rng([seed, b, k])
-        out.append(resample(P_c, clouds_cfg.num_points, rng))
+        n = clouds_cfg.num_points
+        if len(idx) == 0:
+            out.append((np.zeros((n, 3), np.float32), 0))
+            continue
+        sel = idx[resample_indices(len(idx), n, rng)]
+        out.append((np.stack([x[sel], y[sel], z[sel]], axis=1).astype(np.float32), len(idx)))
     return out

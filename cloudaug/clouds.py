@@ -60,14 +60,18 @@ def frame_cloud(depth: np.ndarray, rgb: np.ndarray, cam: Camera, cfg: CloudsConf
     return depth_to_cloud(depth, cam, cfg.max_depth, mask)
 
 
+def resample_indices(m: int, n: int, rng: np.random.Generator) -> np.ndarray:
+    """n indices into m points: a random subset when m >= n, else all m plus random repeats."""
+    if m >= n:
+        return rng.choice(m, size=n, replace=False)
+    return np.concatenate([rng.permutation(m), rng.integers(0, m, size=n - m)])
+
+
 def resample(points: np.ndarray, n: int, rng: np.random.Generator) -> tuple[np.ndarray, int]:
     """Exactly n points: a random subset when there are more, all of them plus random
     repeats when fewer, zeros when none. Returns (points (n, 3) float32, n_valid)."""
     m = len(points)
     if m == 0:
         return np.zeros((n, 3), np.float32), 0
-    if m >= n:
-        idx = rng.choice(m, size=n, replace=False)
-    else:
-        idx = np.concatenate([rng.permutation(m), rng.integers(0, m, size=n - m)])
+    idx = resample_indices(m, n, rng)
     return np.ascontiguousarray(points[idx], dtype=np.float32), m

@@ -164,6 +164,23 @@ def in_view(P_c: np.ndarray, cam: Camera, max_depth: float | None = None) -> np.
     return m
 
 
+def view_mask(x: np.ndarray, y: np.ndarray, z: np.ndarray, cam: Camera,
+              max_depth: float | None = None, margin: float = -1e-3) -> np.ndarray:
+    """Same test as `in_view` on coordinate columns, without dividing by z (hot path).
+
+    `margin` grows (> 0) or shrinks (< 0) the image in pixels. The default shrinks it by
+    1e-3 px so that float32 rounding never lets a point through that
+    `in_image(project(...))` would reject; use +1e-3 for the complementary "outside" test.
+    """
+    e = -margin
+    fx_x, fy_y = cam.fx * x, cam.fy * y
+    m = (z > 0) & (fx_x >= (e - 0.5 - cam.cx) * z) & (fx_x < (cam.width - 0.5 - e - cam.cx) * z)
+    m &= (fy_y >= (e - 0.5 - cam.cy) * z) & (fy_y < (cam.height - 0.5 - e - cam.cy) * z)
+    if max_depth is not None:
+        m &= z <= max_depth
+    return m
+
+
 def pixel_rays(cam: Camera) -> np.ndarray:
     """(H, W, 3) rays K^-1 [u, v, 1] (z = 1) through every pixel centre (integer u, v)."""
     u, v = np.meshgrid(np.arange(cam.width, dtype=np.float64), np.arange(cam.height, dtype=np.float64))
