@@ -1,0 +1,206 @@
+"""pycolmap 4.x structure from motion for one forward-moving frame sequence.
+
+The steps are plain functions over a work folder (images/, database.db, sparse_<mapper>/)
+so `pipeline.estimate_poses` can skip the ones a previous run finished:
+
+    write_images -> extract_features -> match_sequential -> run_mapper -> largest model
+
+Choices for driving video (forward motion, low parallax, one camera):
+- one shared camera (CameraMode.SINGLE); PINHOLE with the known intrinsics held fixed in
+  every bundle adjustment and absolute-pose step, or SIMPLE_RADIAL refined when only a
+  field of view is known;
+- sequential pairing with a linear window (`overlap`); quadratic pairs (i + 2^k) are
+  optional and off by default: alone they gave silent rotation errors at bends;
+- incremental mapping with a relaxed initialisation: forward motion makes the epipole sit
+  inside the image and triangulation angles small, so COLMAP's defaults
+  (init_max_forward_motion 0.95, init_min_tri_angle 16°) reject every pair ("no good
+  initial image pair");
+- the global mapper (GLOMAP in pycolmap 4) as the alternative.
+"""
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from cloudaug.geometry import Camera
+
+log = logging.getLogger(__name__)
+
+
+def _pycolmap():
+    import pycolmap  # imported lazily: it is heavy and only this stage needs it
+    return pycolmap
+
+
+def image_name(i: int) -> str:
+    return f"{i:06d}.png"
+
+
+def write_images(images: np.ndarray, indices: np.ndarray, image_dir: Path) -> list[str]:
+    """Write the chosen RGB frames as PNG (what COLMAP's reader takes); returns their names."""
+    image_dir.mkdir(parents=True, exist_ok=True)
+    names = []
+    for i in indices:
+        name = image_name(int(i))
+        p = image_dir / name
+        if not p.exists():
+            tmp = image_dir / f".{name}.tmp.png"
+            cv2.imwrite(str(tmp), cv2.cvtColor(images[int(i)], cv2.COLOR_RGB2BGR))
+            tmp.replace(p)
+        names.append(name)
+    return names
+
+
+def extract_features(db_path: Path, image_dir: Path, names: list[str], camera: Camera, refine_intrinsics: bool,
+                     max_features: int = 4096, num_threads: int = -1) -> None:
+    pc = _pycolmap()
+    ro = pc.ImageReaderOptions()
+    if refine_intrinsics:
+        ro.camera_model = "SIMPLE_RADIAL"
+        ro.camera_params = f"{0.5 * (camera.fx + camera.fy)!r},{camera.cx!r},{camera.cy!r},0"
+    else:
+        ro.camera_model = "PINHOLE"
+        ro.camera_params = f"{camera.fx!r},{camera.fy!r},{camera.cx!r},{camera.cy!r}"
+    eo = pc.FeatureExtractionOptions()
+    eo.num_threads = num_threads
+    eo.use_gpu = False
+    eo.sift.max_num_features = int(max_features)
+    pc.extract_features(db_path, image_dir, image_names=names, camera_mode=pc.CameraMode.SINGLE,
+                        reader_options=ro, extraction_options=eo, device=pc.Device.cpu)
+
+
+def match_sequential(db_path: Path, overlap: int, quadratic_overlap: bool, num_threads: int = -1, seed: int = 0) -> None:
+    pc = _pycolmap()
+    po = pc.SequentialPairingOptions()
+    po.overlap = int(overlap)
+    po.quadratic_overlap = bool(quadratic_overlap)
+    po.loop_detection = False
+    po.num_threads = num_threads
+    mo = pc.FeatureMatchingOptions()
+    mo.num_threads = num_threads
+    mo.use_gpu = False
+    vo = pc.TwoViewGeometryOptions()
+    ro = vo.ransac
+    ro.random_seed = int(seed)
+    vo.ransac = ro
+    pc.match_sequential(db_path, matching_options=mo, pairing_options=po, verification_options=vo,
+                        device=pc.Device.cpu)
+
+
+def database_stats(db_path: Path) -> dict:
+    pc = _pycolmap()
+    db = pc.Database.open(db_path)
+    try:
+        n = db.num_images()
+        return {"num_images": int(n), "mean_keypoints": float(db.num_keypoints() / max(n, 1)),
+                "verified_pairs": int(db.num_verified_image_pairs())}
+    finally:
+        db.close()
+
+
+def incremental_options(refine_intrinsics: bool, seed: int, num_threads: int, relaxed: int = 1):
+    """IncrementalPipelineOptions for forward motion; `relaxed` 2 loosens the init further."""
+    pc = _pycolmap()
+    o = pc.IncrementalPipelineOptions()
+    o.num_threads = num_threads
+    o.random_seed = int(seed)
+    o.multiple_models = True           # so fragmentation is seen and reported, not hidden
+    o.min_model_size = 5
+    o.extract_colors = False
+    o.ba_refine_focal_length = refine_intrinsics
+    o.ba_refine_extra_params = refine_intrinsics
+    o.ba_refine_principal_point = False
+    m = o.mapper
+    m.random_seed = int(seed)
+    m.num_threads = num_threads
+    m.abs_pose_refine_focal_length = refine_intrinsics
+    m.abs_pose_refine_extra_params = refine_intrinsics
+    m.init_max_forward_motion = 1.0     # forward motion is the normal case here
+    m.init_min_tri_angle = 4.0 if relaxed <= 1 else 2.0
+    m.init_min_num_inliers = 100 if relaxed <= 1 else 50
+    m.init_max_reg_trials = 2 if relaxed <= 1 else 4
+    m.max_reg_trials = 3 if relaxed <= 1 else 5
+    o.mapper = m
+    o.init_num_trials = 200 if relaxed <= 1 else 400
+    return o
+
+
+def global_options(refine_intrinsics: bool, seed: int, num_threads: int):
+    pc = _pycolmap()
+    o = pc.GlobalPipelineOptions()
+    o.num_threads = num_threads
+    o.random_seed = int(seed)
+    o.min_model_size = 5
+    m = o.mapper
+    m.random_seed = int(seed)
+    m.num_threads = num_threads
+    ba = m.bundle_adjustment
+    ba.refine_focal_length = refine_intrinsics
+    ba.refine_extra_params = refine_intrinsics
+    ba.refine_principal_point = False
+    m.bundle_adjustment = ba
+    gp = m.global_positioning
+    gp.use_gpu = False
+    gp.random_seed = int(seed)
+    m.global_positioning = gp
+    ra = m.rotation_averaging
+    ra.random_seed = int(seed)
+    m.rotation_averaging = ra
+    o.mapper = m
+    return o
+
+
+def run_mapper(mapper: str, db_path: Path, image_dir: Path, out_dir: Path, refine_intrinsics: bool,
+               seed: int = 0, num_threads: int = -1, relaxed: int = 1) -> list:
+    """Run the incremental or global mapper; returns the reconstructions, largest first."""
+    pc = _pycolmap()
+    pc.set_random_seed(int(seed))
+    out_dir.mkdir(parents=True, exist_ok=True)
+    if mapper == "incremental":
+        recs = pc.incremental_mapping(db_path, image_dir, out_dir,
+                                      incremental_options(refine_intrinsics, seed, num_threads, relaxed))
+    elif mapper == "global":
+        recs = pc.global_mapping(db_path, image_dir, out_dir, global_options(refine_intrinsics, seed, num_threads))
+    else:
+        raise ValueError(f"unknown mapper {mapper!r}")
+    return sorted(recs.values(), key=lambda r: r.num_reg_images(), reverse=True)
+
+
+def read_models(out_dir: Path) -> list:
+    """Reconstructions a previous run wrote under out_dir/<k>/, largest first."""
+    pc = _pycolmap()
+    recs = []
+    for d in sorted(p for p in out_dir.iterdir() if p.is_dir()) if out_dir.is_dir() else []:
+        if (d / "images.bin").exists() or (d / "frames.bin").exists():
+            recs.append(pc.Reconstruction(d))
+    return sorted(recs, key=lambda r: r.num_reg_images(), reverse=True)
+
+
+def model_poses(rec, name_to_frame: dict[str, int]) -> dict[int, np.ndarray]:
+    """{frame index: T_wc (4, 4)} for every registered image of a reconstruction."""
+    out = {}
+    for img in rec.images.values():
+        if not img.has_pose or img.name not in name_to_frame:
+            continue
+        T_cw = np.eye(4)
+        T_cw[:3, :4] = img.cam_from_world().matrix()
+        R, t = T_cw[:3, :3], T_cw[:3, 3]
+        T = np.eye(4)
+        T[:3, :3] = R.T
+        T[:3, 3] = -R.T @ t
+        out[name_to_frame[img.name]] = T
+    return out
+
+
+def model_points(rec, min_track: int = 3, max_error_px: float = 2.0) -> np.ndarray:
+    """Sparse 3D points (M, 3) seen in >= min_track images with reprojection error <= max_error_px."""
+    pts = [p.xyz for p in rec.points3D.values() if p.track.length() >= min_track and p.error <= max_error_px]
+    return np.asarray(pts, dtype=np.float64).reshape(-1, 3)
+
+
+def model_camera(rec) -> dict:
+    cam = next(iter(rec.cameras.values()))
+    return {"model": str(cam.model).split(".")[-1], "params": [float(v) for v in cam.params]}

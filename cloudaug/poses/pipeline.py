@@ -1,0 +1,392 @@
+"""Camera poses for a frame sequence: SfM (or a pose file), metric scale, quality figures.
+
+    estimate_poses(sequence, cfg, work_dir) -> PoseResult
+
+reads as the algorithm: keyframes -> features -> sequential matches -> mapper (with one
+fallback) -> largest model -> non-keyframes by SE(3) interpolation -> metric scale ->
+quality (and trajectory metrics when gt/poses.txt lies beside the input).
+Each SfM stage is cached in work_dir/poses/ under a fingerprint of its inputs, so a re-run
+resumes where the last one stopped.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import shutil
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from cloudaug import CloudaugError
+from cloudaug.config import PosesConfig
+from cloudaug.poses import colmap
+from cloudaug.poses.interp import interpolate_poses
+from cloudaug.poses.keyframes import select_keyframes
+from cloudaug.poses.metrics import trajectory_metrics
+from cloudaug.poses.scale import SCALE_METHODS, scale_from_camera_height, scale_from_speed, scale_poses
+
+log = logging.getLogger(__name__)
+
+MAPPERS = ("incremental", "global")
+CACHE_VERSION = 1
+
+
+@dataclass
+class PoseResult:
+    """Metric camera-to-world poses for every frame and how they were obtained."""
+
+    T_wc: np.ndarray                     # (F, 4, 4) float64, metres
+    quality: dict = field(default_factory=dict)
+    points_world: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))  # (M, 3) metres
+    keyframes: np.ndarray | None = None  # frame indices that went through SfM
+    interpolated: np.ndarray | None = None  # (F,) bool: pose interpolated, not estimated
+
+
+# ----------------------------------------------------------------------------- helpers
+
+def _say(progress: bool, msg: str) -> None:
+    log.info(msg)
+    if progress:
+        print(f"[poses] {msg}", flush=True)
+
+
+def _fingerprint(*parts) -> str:
+    h = hashlib.sha256()
+    for p in parts:
+        if isinstance(p, np.ndarray):
+            h.update(np.ascontiguousarray(p).tobytes())
+        else:
+            h.update(json.dumps(p, sort_keys=True, default=str).encode())
+        h.update(b"|")
+    return h.hexdigest()[:16]
+
+
+def _refine_intrinsics(sequence, cfg: PosesConfig) -> bool:
+    mode = getattr(cfg, "intrinsics", "auto")
+    if mode == "fixed":
+        return False
+    if mode == "refine":
+        return True
+    if mode != "auto":
+        raise CloudaugError(f"poses.intrinsics: unknown mode {mode!r} (auto, fixed or refine)")
+    # auto: the intrinsics are known when intrinsics.json lies beside the input (frames.py
+    # reads it from there); otherwise they came from --fov and are only approximate.
+    src = Path(getattr(sequence, "source", ""))
+    root = src if src.is_dir() else src.parent
+    return not (root / "intrinsics.json").is_file()
+
+
+def find_ground_truth(sequence) -> Path | None:
+    """gt/poses.txt beside the input (what `cloudaug sim record` writes), if any."""
+    src = Path(getattr(sequence, "source", ""))
+    root = src if src.is_dir() else src.parent
+    p = root / "gt" / "poses.txt"
+    return p if p.is_file() else None
+
+
+def _select_rows(T_all: np.ndarray, stamps: np.ndarray | None, sequence, what: Path) -> np.ndarray:
+    """Pose-file rows for the sequence's frames (after stride / max_frames)."""
+    F = len(sequence.images)
+    idx = getattr(sequence, "frame_indices", None)
+    if idx is not None and len(idx) == F and len(T_all) > int(np.max(idx)) and len(T_all) != F:
+        return T_all[np.asarray(idx, dtype=np.int64)]
+    if len(T_all) == F:
+        return T_all
+    if stamps is not None and len(stamps) >= 2:
+        ts = np.asarray(sequence.timestamps, dtype=np.float64)
+        if ts[0] >= stamps[0] - 1e-6 and ts[-1] <= stamps[-1] + 1e-6:
+            order = np.argsort(stamps)
+            return interpolate_poses(stamps[order], T_all[order], ts)
+    raise CloudaugError(f"{what}: {len(T_all)} poses for {F} frames (and no frame indices or timestamps to match them)")
+
+
+def ground_truth_metrics(sequence, T_wc: np.ndarray) -> dict | None:
+    """trajectory_metrics against gt/poses.txt beside the input, or None when there is none."""
+    p = find_ground_truth(sequence)
+    if p is None:
+        return None
+    from cloudaug.io.posefiles import read_poses
+    T_all, stamps = read_poses(p)
+    T_gt = _select_rows(T_all, stamps, sequence, p)
+    m = trajectory_metrics(T_wc, T_gt)
+    m["gt_path"] = str(p)
+    return m
+
+
+def rotation_jumps(T_wc: np.ndarray, factor: float = 6.0, floor_deg: float = 1.5) -> list[int]:
+    """Frames whose rotation step is far above the local typical one: a sign of a broken model."""
+    from cloudaug.geometry import rotation_angle_deg
+    R = T_wc[:, :3, :3]
+    if len(R) < 5:
+        return []
+    step = rotation_angle_deg(np.swapaxes(R[:-1], 1, 2) @ R[1:])
+    med = np.array([np.median(step[max(0, i - 5): i + 6]) for i in range(len(step))])
+    return [int(i + 1) for i in np.nonzero(step > np.maximum(factor * med, floor_deg))[0]]
+
+
+# ----------------------------------------------------------------------------- cache
+
+class _Cache:
+    """work_dir/poses/state.json: which stages finished, under which fingerprint."""
+
+    def __init__(self, root: Path, key: str):
+        self.root = root
+        self.file = root / "state.json"
+        state = {}
+        if self.file.is_file():
+            try:
+                state = json.loads(self.file.read_text())
+            except json.JSONDecodeError:
+                state = {}
+        if state.get("key") != key or state.get("version") != CACHE_VERSION:
+            if root.exists():
+                shutil.rmtree(root)
+            state = {"key": key, "version": CACHE_VERSION, "done": {}}
+        root.mkdir(parents=True, exist_ok=True)
+        self.state = state
+
+    def done(self, stage: str):
+        return self.state["done"].get(stage)
+
+    def mark(self, stage: str, info=True) -> None:
+        self.state["done"][stage] = info
+        tmp = self.file.with_suffix(".tmp")
+        tmp.write_text(json.dumps(self.state, indent=1, default=str))
+        tmp.replace(self.file)
+
+
+# ----------------------------------------------------------------------------- SfM
+
+def _registration_error(F_key: int, recs: list, mapper: str, tried: list[dict]) -> CloudaugError:
+    sizes = [r.num_reg_images() for r in recs]
+    largest = sizes[0] if sizes else 0
+    tried_txt = "; ".join(f"{t['mapper']}: {t['registered']}/{F_key} in the largest of {t['num_models']} model(s)"
+                          for t in tried)
+    return CloudaugError(
+        f"camera pose estimation failed: {largest} of {F_key} keyframes registered in the largest model "
+        f"({len(sizes)} model(s), sizes {sizes[:6]}); tried {tried_txt}. Try: --set poses.mapper="
+        f"{'global' if mapper == 'incremental' else 'incremental'}, a larger --set poses.match_overlap=20, "
+        f"--set poses.keyframe_min_flow_px=4 (more baseline), check the intrinsics (intrinsics.json or --fov), "
+        f"or pass known poses with --poses FILE")
+
+
+def _run_sfm(sequence, cfg: PosesConfig, root: Path, keys: np.ndarray, refine: bool, seed: int,
+             progress: bool, timings: dict) -> tuple[object, dict, list[dict]]:
+    """Features, matches and mapping over the keyframes (cached); returns (model, name->frame, attempts)."""
+    num_threads = int(getattr(cfg, "num_threads", -1))
+    image_dir = root / "images"
+    db_path = root / "database.db"
+    sfm_key = _fingerprint("sfm", [int(k) for k in keys], refine, cfg.match_overlap, cfg.quadratic_overlap,
+                           cfg.max_features)
+    cache = _Cache(root, sfm_key)
+    names = [colmap.image_name(int(i)) for i in keys]
+    name_to_frame = {n: int(i) for n, i in zip(names, keys)}
+
+    t = time.perf_counter()
+    if not cache.done("features"):
+        if db_path.exists():
+            db_path.unlink()
+        colmap.write_images(sequence.images, keys, image_dir)
+        _say(progress, f"SIFT features for {len(keys)} keyframes")
+        colmap.extract_features(db_path, image_dir, names, sequence.camera, refine, cfg.max_features, num_threads)
+        cache.mark("features")
+    timings["features_s"] = time.perf_counter() - t
+
+    t = time.perf_counter()
+    if not cache.done("matches"):
+        _say(progress, f"sequential matching (overlap {cfg.match_overlap}"
+                       f"{', quadratic' if cfg.quadratic_overlap else ''})")
+        pc = colmap._pycolmap()
+        db = pc.Database.open(db_path)
+        db.clear_matches()
+        db.clear_two_view_geometries()
+        db.close()
+        colmap.match_sequential(db_path, cfg.match_overlap, cfg.quadratic_overlap, num_threads, seed)
+        cache.mark("matches", colmap.database_stats(db_path))
+    timings["matching_s"] = time.perf_counter() - t
+
+    need = max(2, int(np.ceil(cfg.min_registered_ratio * len(keys))))
+    order = [cfg.mapper] + ([m for m in MAPPERS if m != cfg.mapper] if cfg.fallback else [])
+    attempts: list[dict] = []
+    best = None
+    t = time.perf_counter()
+    for mapper in order:
+        out_dir = root / f"sparse_{mapper}"
+        ta = time.perf_counter()
+        if cache.done(f"map_{mapper}"):
+            recs = colmap.read_models(out_dir)
+        else:
+            if out_dir.exists():
+                shutil.rmtree(out_dir)
+            _say(progress, f"{mapper} mapping")
+            try:
+                recs = colmap.run_mapper(mapper, db_path, image_dir, out_dir, refine, seed, num_threads)
+            except Exception as e:  # pycolmap raises plain RuntimeError/ValueError on bad input
+                log.warning("%s mapper raised %s", mapper, e)
+                recs = []
+            # models written by the mapper are re-read on resume; keep only the sorted ones
+            if out_dir.exists():
+                shutil.rmtree(out_dir)
+            for k, r in enumerate(recs):
+                (out_dir / str(k)).mkdir(parents=True, exist_ok=True)
+                r.write(out_dir / str(k))
+            cache.mark(f"map_{mapper}", True)
+        reg = recs[0].num_reg_images() if recs else 0
+        att = {"mapper": mapper, "registered": int(reg), "num_models": len(recs),
+               "model_sizes": [r.num_reg_images() for r in recs][:10],
+               "mean_reproj_error_px": float(recs[0].compute_mean_reprojection_error()) if recs else None,
+               "seconds": time.perf_counter() - ta}
+        attempts.append(att)
+        _say(progress, f"{mapper}: {reg}/{len(keys)} keyframes in the largest of {len(recs)} model(s), "
+                       f"reprojection error {att['mean_reproj_error_px'] or float('nan'):.3f} px")
+        if recs and (best is None or reg > best[0].num_reg_images()):
+            best = (recs[0], mapper, recs)
+        if reg >= need:
+            break
+    timings["mapping_s"] = time.perf_counter() - t
+    if best is None or best[0].num_reg_images() < need:
+        raise _registration_error(len(keys), best[2] if best else [], cfg.mapper, attempts)
+    return best[0], name_to_frame, attempts
+
+
+# ----------------------------------------------------------------------------- main
+
+def _from_file(sequence, cfg: PosesConfig) -> PoseResult:
+    from cloudaug.io.posefiles import read_poses
+    path = Path(cfg.source)
+    if not path.is_file():
+        raise CloudaugError(f"{path}: pose file not found (poses.source is 'colmap' or a KITTI/TUM file)")
+    T_all, stamps = read_poses(path)
+    T = _select_rows(T_all, stamps, sequence, path)
+    quality = {"source": str(path), "registered_ratio": 1.0, "num_models": 1, "mapper": "file",
+               "interpolated_frames": 0}
+    s, info = 1.0, {"scale_method": "none"}
+    if cfg.scale == "factor":
+        s, info = float(cfg.scale_factor), {"scale_method": "factor"}
+    elif cfg.scale == "speed":
+        s, info = scale_from_speed(T, sequence.timestamps, cfg.speed_mps)
+    elif cfg.scale == "camera_height":
+        # A pose file is taken as metric unless a scale is asked for explicitly; camera
+        # height needs sparse points, which a pose file does not bring.
+        info = {"scale_method": "none", "note": "pose file taken as metric (scale=camera_height needs SfM points)"}
+    quality.update(info)
+    quality["scale_factor"] = float(s)
+    return PoseResult(T_wc=scale_poses(T, s), quality=quality, keyframes=np.arange(len(T)),
+                      interpolated=np.zeros(len(T), bool))
+
+
+def estimate_poses(sequence, cfg: PosesConfig | None = None, work_dir: Path | str | None = None,
+                   progress: bool = True, seed: int = 0) -> PoseResult:
+    """Metric camera-to-world poses for every frame of `sequence` (see module docstring).
+
+    cfg.source 'colmap' runs SfM (cached in work_dir/poses/); any other value is a KITTI or
+    TUM pose file. Raises CloudaugError with the figures when registration fails or
+    fragments below cfg.min_registered_ratio.
+    """
+    cfg = cfg or PosesConfig()
+    if cfg.scale not in SCALE_METHODS:
+        raise CloudaugError(f"poses.scale: unknown method {cfg.scale!r} (choose from {', '.join(SCALE_METHODS)})")
+    if cfg.source != "colmap":
+        res = _from_file(sequence, cfg)
+        gt = ground_truth_metrics(sequence, res.T_wc)
+        if gt:
+            res.quality.update({k: gt[k] for k in ("ate_m", "ate_pct_of_path", "rot_err_deg", "scale_error_pct")})
+            res.quality["gt"] = gt
+        return res
+    if cfg.mapper not in MAPPERS:
+        raise CloudaugError(f"poses.mapper: unknown mapper {cfg.mapper!r} (incremental or global)")
+    F = len(sequence.images)
+    if F < 3:
+        raise CloudaugError(f"camera pose estimation needs at least 3 frames, got {F}")
+    work_dir = Path(work_dir) if work_dir is not None else Path(str(sequence.source) + ".work")
+    root = work_dir / "poses"
+    t0 = time.perf_counter()
+    timings: dict[str, float] = {}
+
+    t = time.perf_counter()
+    keys, flow = select_keyframes(sequence.images, cfg.keyframe_min_flow_px, cfg.keyframe_max_gap)
+    timings["keyframes_s"] = time.perf_counter() - t
+    _say(progress, f"{len(keys)} keyframes of {F} frames (min flow {cfg.keyframe_min_flow_px} px)")
+    refine = _refine_intrinsics(sequence, cfg)
+
+    rec, name_to_frame, attempts = _run_sfm(sequence, cfg, root, keys, refine, seed, progress, timings)
+    mapper = attempts[-1]["mapper"] if attempts[-1]["registered"] == rec.num_reg_images() else cfg.mapper
+    for a in attempts:
+        if a["registered"] == rec.num_reg_images():
+            mapper = a["mapper"]
+            break
+
+    t = time.perf_counter()
+    poses = colmap.model_poses(rec, name_to_frame)
+    reg_frames = np.array(sorted(poses), dtype=np.int64)
+    T_key = np.stack([poses[i] for i in reg_frames])
+    missing_keys = sorted(set(int(k) for k in keys) - set(reg_frames.tolist()))
+    ts = np.asarray(sequence.timestamps, dtype=np.float64)
+    if not (len(ts) == F and np.all(np.diff(ts) > 0)):
+        ts = np.arange(F, dtype=np.float64)
+    T = interpolate_poses(ts[reg_frames], T_key, ts, max_extrapolate=float(cfg.keyframe_max_gap))
+    T[reg_frames] = T_key
+    interpolated = np.ones(F, bool)
+    interpolated[reg_frames] = False
+    gaps = np.diff(reg_frames)
+    max_gap = int(max(gaps.max() if len(gaps) else 1, reg_frames[0] + 1, F - reg_frames[-1]))
+    points = colmap.model_points(rec)
+    timings["assemble_s"] = time.perf_counter() - t
+
+    t = time.perf_counter()
+    s, info = 1.0, {"scale_method": "none"}
+    if cfg.scale == "camera_height":
+        s, info = scale_from_camera_height(T, points, cfg.camera_height_m, seed=seed)
+    elif cfg.scale == "speed":
+        s, info = scale_from_speed(T, sequence.timestamps, cfg.speed_mps)
+    elif cfg.scale == "factor":
+        s, info = float(cfg.scale_factor), {"scale_method": "factor"}
+    T = scale_poses(T, s)
+    points = points * s
+    timings["scale_s"] = time.perf_counter() - t
+    timings["total_s"] = time.perf_counter() - t0
+
+    reproj = float(rec.compute_mean_reprojection_error())
+    jumps = rotation_jumps(T)
+    warnings = []
+    if jumps:
+        warnings.append(f"abrupt rotation at frames {jumps[:10]}: the model may be broken there")
+    if reproj > 1.0:
+        warnings.append(f"mean reprojection error {reproj:.2f} px is high for fixed intrinsics")
+    if missing_keys:
+        warnings.append(f"{len(missing_keys)} keyframe(s) not registered, interpolated: {missing_keys[:10]}")
+    quality = {
+        "source": "colmap",
+        "mapper": mapper,
+        "registered_ratio": float(len(reg_frames) / len(keys)),
+        "registered_frames": int(len(reg_frames)),
+        "num_keyframes": int(len(keys)),
+        "num_frames": int(F),
+        "num_models": int(attempts[-1]["num_models"]) if attempts[-1]["mapper"] == mapper else
+        int(next(a["num_models"] for a in attempts if a["mapper"] == mapper)),
+        "mean_reproj_error_px": reproj,
+        "mean_track_length": float(rec.compute_mean_track_length()),
+        "num_points3D": int(rec.num_points3D()),
+        "interpolated_frames": int(interpolated.sum()),
+        "max_interpolation_gap": max_gap,
+        "intrinsics": "refined" if refine else "fixed",
+        "camera": colmap.model_camera(rec),
+        "attempts": attempts,
+        "rotation_jumps": jumps,
+        "warnings": warnings,
+        "timings": timings,
+    }
+    quality.update(info)
+    quality["scale_factor"] = float(s)
+    for w in warnings:
+        _say(progress, "warning: " + w)
+    gt = ground_truth_metrics(sequence, T)
+    if gt:
+        quality.update({k: gt[k] for k in ("ate_m", "ate_pct_of_path", "rot_err_deg", "scale_error_pct")})
+        quality["gt"] = gt
+        _say(progress, f"vs ground truth: ATE {gt['ate_m']:.3f} m ({gt['ate_pct_of_path']:.3f} % of path), "
+                       f"rotation {gt['rot_err_deg']:.3f} deg, scale error {gt['scale_error_pct']:+.2f} %")
+    return PoseResult(T_wc=T, quality=quality, points_world=points, keyframes=keys, interpolated=interpolated)
