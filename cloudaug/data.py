@@ -1,0 +1,290 @@
+"""Reading cloudaug datasets: a numpy reader and a PyTorch Dataset, over Zarr v3 or HDF5.
+
+    from cloudaug.data import open_dataset, CloudDataset, ChunkShuffleSampler
+
+    with open_dataset("drive.zarr") as ds:          # numpy only, no torch import
+        ds.points(0), ds["samples/dx"], ds.split("train"), ds.sample(0)
+
+    train = CloudDataset("drive.zarr", split="train")
+    loader = DataLoader(train, batch_size=32, sampler=ChunkShuffleSampler(train), num_workers=2)
+
+Files are opened lazily in the process that reads them (robomimic style): a reader that
+is pickled into a DataLoader worker, or used after a fork, opens its own handles, so
+workers never share one. Decoded samples/points chunks are kept in a small LRU cache,
+so sequential (and chunk-shuffled) reads decode each chunk once.
+"""
+from __future__ import annotations
+
+import os
+from collections import OrderedDict
+from pathlib import Path
+
+import numpy as np
+
+from cloudaug import CloudaugError, __version__
+from cloudaug.shards.reader import detect_format, open_backend
+from cloudaug.shards.schema import FORMAT_NAME, SCHEMA_VERSION, SPLIT_NAMES
+
+SCALAR_FIELDS = ("dx", "steer", "offset", "n_valid", "frame", "sequence")
+
+
+class DatasetReader:
+    """Numpy reader of one cloudaug dataset (either format; format autodetected).
+
+    Small arrays (everything but samples/points) are read whole on first use and kept;
+    points are read per storage chunk through an LRU cache of `cache_chunks` chunks.
+    """
+
+    def __init__(self, path, cache_chunks: int = 8):
+        self.path = Path(path)
+        self.format = detect_format(self.path)
+        self.cache_chunks = max(1, int(cache_chunks))
+        self._backend = None
+        self._pid = None
+        self._cache: OrderedDict[int, np.ndarray] = OrderedDict()
+        self._small: dict[str, np.ndarray] = {}
+        b = self._b()
+        self.attrs = b.attrs()
+        self._check_header()
+        try:
+            shp = b.shape("samples/points")
+        except CloudaugError:
+            raise
+        self.num_samples = int(shp[0])
+        self.num_points = int(shp[1]) if len(shp) > 1 else 0
+        self.chunk_rows = b.chunk_rows("samples/points")
+
+    # -- lifecycle -----------------------------------------------------------------
+    def _check_header(self) -> None:
+        fmt = self.attrs.get("format")
+        if fmt != FORMAT_NAME:
+            raise CloudaugError(f"{self.path}: not a cloudaug dataset (root attribute format={fmt!r})")
+        v = self.attrs.get("schema_version")
+        if v != SCHEMA_VERSION:
+            raise CloudaugError(f"{self.path}: schema_version {v!r} is not supported "
+                                f"(cloudaug {__version__} reads schema_version {SCHEMA_VERSION})")
+
+    def _b(self):
+        """The backend of this process, opened on first use (and again after a fork)."""
+        pid = os.getpid()
+        if self._backend is None or self._pid != pid:
+            self._backend = open_backend(self.path, self.format)   # never reuse a parent's handle
+            self._pid = pid
+            self._cache.clear()
+        return self._backend
+
+    def close(self) -> None:
+        if self._backend is not None and self._pid == os.getpid():
+            self._backend.close()
+        self._backend = None
+        self._cache.clear()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+    def __getstate__(self):
+        state = self.__dict__.copy()
+        state["_backend"] = None
+        state["_pid"] = None
+        state["_cache"] = OrderedDict()
+        return state
+
+    # -- arrays --------------------------------------------------------------------
+    def __len__(self) -> int:
+        return self.num_samples
+
+    def names(self) -> list[str]:
+        return self._b().names()
+
+    def __getitem__(self, name: str) -> np.ndarray:
+        """A whole array by its schema name ("samples/dx", "frames/T_wc", ...)."""
+        if name == "samples/points":
+            return self.points_batch(np.arange(self.num_samples))
+        if name not in self._small:
+            self._small[name] = self._b().read(name)
+        return self._small[name]
+
+    def split(self, name: str) -> np.ndarray:
+        if name in (None, "all"):
+            return np.arange(self.num_samples, dtype=np.int64)
+        if name not in SPLIT_NAMES:
+            raise CloudaugError(f"{self.path}: no split {name!r} (splits: {', '.join(SPLIT_NAMES)}, all)")
+        return self[f"splits/{name}"]
+
+    @property
+    def splits(self) -> dict[str, np.ndarray]:
+        return {s: self.split(s) for s in SPLIT_NAMES}
+
+    @property
+    def sequence_names(self) -> list[str]:
+        return list(self.attrs.get("sequence_names") or [])
+
+    @property
+    def card(self) -> str:
+        if self.format == "zarr":
+            p = self.path / "README.md"
+            return p.read_text() if p.exists() else ""
+        return str(self.attrs.get("card", ""))
+
+    def _chunk(self, k: int) -> np.ndarray:
+        c = self._cache.get(k)
+        if c is not None:
+            self._cache.move_to_end(k)
+            return c
+        b = self._b()
+        c = b.read_chunk("samples/points", k)
+        self._cache[k] = c
+        while len(self._cache) > self.cache_chunks:
+            self._cache.popitem(last=False)
+        return c
+
+    def points(self, i: int) -> np.ndarray:
+        """Sample i's cloud, (N, 3) float32 (a fresh, writable array)."""
+        i = int(i)
+        if not -self.num_samples <= i < self.num_samples:
+            raise IndexError(f"sample {i} out of range (dataset has {self.num_samples})")
+        i %= self.num_samples
+        k, r = divmod(i, self.chunk_rows)
+        return self._chunk(k)[r].copy()
+
+    def points_batch(self, indices) -> np.ndarray:
+        """Clouds of many samples, (B, N, 3); each needed chunk is decoded once."""
+        idx = np.asarray(indices, dtype=np.int64).reshape(-1)
+        out = np.empty((len(idx), self.num_points, 3), dtype=np.float32)
+        if len(idx) == 0:
+            return out
+        if idx.min() < 0 or idx.max() >= self.num_samples:
+            raise IndexError(f"sample indices out of range (dataset has {self.num_samples})")
+        ks, rs = np.divmod(idx, self.chunk_rows)
+        order = np.argsort(ks, kind="stable")
+        for k in np.unique(ks):
+            sel = order[ks[order] == k]
+            out[sel] = self._chunk(int(k))[rs[sel]]
+        return out
+
+    def sample(self, i: int) -> dict:
+        """One sample as numpy: points, labels, its base-frame pose, K and image size."""
+        i = int(i) % max(self.num_samples, 1)
+        out = {"index": i, "points": self.points(i)}
+        for f in SCALAR_FIELDS:
+            out[f] = self[f"samples/{f}"][i]
+        out["T_wc"] = self["frames/T_wc"][out["frame"]]
+        out["K"] = self["sequences/K"][out["sequence"]]
+        out["image_size"] = self["sequences/image_size"][out["sequence"]]
+        return out
+
+    def __repr__(self) -> str:
+        return (f"DatasetReader({str(self.path)!r}, format={self.format}, samples={self.num_samples}, "
+                f"points={self.num_points})")
+
+
+def open_dataset(path, cache_chunks: int = 8) -> DatasetReader:
+    """Open a cloudaug dataset (Zarr v3 folder or HDF5 file) for numpy reading.
+
+    Raises CloudaugError naming the path when it is not a cloudaug dataset or its
+    schema_version is not the one this cloudaug reads."""
+    return DatasetReader(path, cache_chunks=cache_chunks)
+
+
+# ----------------------------------------------------------------------------- torch
+
+try:
+    import torch
+    from torch.utils.data import Dataset as _TorchDataset, Sampler as _TorchSampler
+except ImportError:  # numpy-only installs can still use open_dataset
+    torch = None
+    _TorchDataset = object
+    _TorchSampler = object
+
+
+class CloudDataset(_TorchDataset):
+    """PyTorch Dataset over one split of a cloudaug dataset (Zarr v3 or HDF5).
+
+    Item i is a dict of tensors: points (N, 3) float32, dx, steer, offset (float32
+    scalars), n_valid, frame, sequence (int64 scalars) and index (the sample's row in
+    the dataset). `transform(item) -> item` is applied last. Safe with num_workers > 0:
+    files are opened lazily by whichever process reads.
+    """
+
+    def __init__(self, path, split: str | None = "train", transform=None, cache_chunks: int = 8):
+        if torch is None:
+            raise CloudaugError("CloudDataset needs PyTorch; use cloudaug.data.open_dataset for numpy")
+        self.reader = DatasetReader(path, cache_chunks=cache_chunks)
+        self.split = split or "all"
+        self.indices = np.ascontiguousarray(self.reader.split(self.split), dtype=np.int64)
+        self.transform = transform
+        self._scalars = {f: self.reader[f"samples/{f}"] for f in SCALAR_FIELDS}
+        self.reader.close()            # nothing open in the parent before workers fork
+
+    @property
+    def chunk_rows(self) -> int:
+        return self.reader.chunk_rows
+
+    @property
+    def path(self) -> Path:
+        return self.reader.path
+
+    def __len__(self) -> int:
+        return len(self.indices)
+
+    def _item(self, j: int, pts: np.ndarray) -> dict:
+        s = self._scalars
+        item = {"points": torch.from_numpy(pts),
+                "dx": torch.tensor(float(s["dx"][j]), dtype=torch.float32),
+                "steer": torch.tensor(float(s["steer"][j]), dtype=torch.float32),
+                "offset": torch.tensor(float(s["offset"][j]), dtype=torch.float32),
+                "n_valid": torch.tensor(int(s["n_valid"][j])),
+                "frame": torch.tensor(int(s["frame"][j])),
+                "sequence": torch.tensor(int(s["sequence"][j])),
+                "index": torch.tensor(int(j))}
+        return self.transform(item) if self.transform is not None else item
+
+    def __getitem__(self, i: int) -> dict:
+        n = len(self.indices)
+        if not -n <= i < n:
+            raise IndexError(f"index {i} out of range for split {self.split!r} of {n} samples")
+        j = int(self.indices[i])
+        return self._item(j, self.reader.points(j))
+
+    def __getitems__(self, positions) -> list[dict]:
+        """Batched fetch used by DataLoader: reads each needed chunk once per batch."""
+        js = self.indices[np.asarray(positions, dtype=np.int64)]
+        pts = self.reader.points_batch(js)
+        return [self._item(int(j), pts[b]) for b, j in enumerate(js)]
+
+
+class ChunkShuffleSampler(_TorchSampler):
+    """Shuffles at storage-chunk granularity: a random order of chunks, and within each
+    window of `window` consecutive chunks a random order of their samples. Every sample
+    of the dataset comes exactly once per epoch, and each chunk is decoded about once
+    (keep `window` <= the dataset's cache_chunks). Seeded: epoch e uses seed + e;
+    call set_epoch(e) or let the epoch count up by itself on each iteration."""
+
+    def __init__(self, dataset: CloudDataset, seed: int = 0, window: int = 4):
+        self.n = len(dataset)
+        chunk = np.asarray(dataset.indices) // dataset.chunk_rows
+        self._groups = [np.flatnonzero(chunk == k) for k in np.unique(chunk)] if self.n else []
+        self.seed = int(seed)
+        self.window = max(1, int(window))
+        self.epoch = 0
+        self._explicit = False
+
+    def set_epoch(self, epoch: int) -> None:
+        self.epoch = int(epoch)
+        self._explicit = True
+
+    def __len__(self) -> int:
+        return self.n
+
+    def __iter__(self):
+        rng = np.random.default_rng([self.seed, self.epoch])
+        if not self._explicit:
+            self.epoch += 1
+        self._explicit = False
+        order = rng.permutation(len(self._groups))
+        for w in range(0, len(order), self.window):
+            pos = np.concatenate([self._groups[g] for g in order[w:w + self.window]])
+            yield from rng.permutation(pos).tolist()

@@ -1,0 +1,310 @@
+"""Format backends for reading cloudaug datasets: Zarr v3 and HDF5 behind one small API.
+
+`Backend.read(name)` reads a whole array with the reference library (zarr-python,
+h5py); `Backend.read_chunk(name, k)` reads storage chunk k along axis 0. For the Zarr
+samples/points array the chunk read goes straight to the sharded layout of the Zarr v3
+spec (shard index at the end, one pread + one decode per chunk) because zarr-python's
+per-call overhead (~1 ms) would dominate a training loop; arrays written by anything
+other than cloudaug's writer fall back to zarr-python.
+"""
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+import numpy as np
+
+from cloudaug import CloudaugError
+
+HDF5_SIGNATURE = b"\x89HDF\r\n\x1a\n"
+_EMPTY = 2 ** 64 - 1
+
+
+def detect_format(path: Path) -> str:
+    path = Path(path)
+    if not path.exists():
+        raise CloudaugError(f"{path}: no such dataset")
+    if path.is_dir():
+        if (path / "zarr.json").is_file():
+            return "zarr"
+        if (path / ".zgroup").is_file():
+            raise CloudaugError(f"{path}: a Zarr v2 store; cloudaug datasets are Zarr v3")
+        raise CloudaugError(f"{path}: not a cloudaug dataset (a folder without zarr.json)")
+    try:
+        with open(path, "rb") as fh:
+            head = fh.read(8)
+    except OSError as e:
+        raise CloudaugError(f"{path}: cannot read ({e.strerror})") from None
+    if head == HDF5_SIGNATURE:
+        return "hdf5"
+    raise CloudaugError(f"{path}: not a cloudaug dataset (neither a Zarr v3 folder nor an HDF5 file)")
+
+
+class _ShardedChunks:
+    """Direct reader of one sharded Zarr v3 array chunked only along axis 0."""
+
+    def __init__(self, array_dir: Path, meta: dict):
+        import numcodecs
+        self.dir = array_dir
+        if meta.get("zarr_format") != 3 or meta.get("node_type") != "array":
+            raise ValueError("not a zarr v3 array")
+        self.shape = tuple(meta["shape"])
+        self.dtype = np.dtype(meta["data_type"]).newbyteorder("<")
+        codecs = meta["codecs"]
+        if len(codecs) != 1 or codecs[0]["name"] != "sharding_indexed":
+            raise ValueError("not sharded")
+        conf = codecs[0]["configuration"]
+        if conf.get("index_location", "end") != "end":
+            raise ValueError("index not at end")
+        if [c["name"] for c in conf["index_codecs"]] != ["bytes", "crc32c"]:
+            raise ValueError("unexpected index codecs")
+        inner = conf["codecs"]
+        if inner[0]["name"] != "bytes" or inner[0].get("configuration", {}).get("endian", "little") != "little":
+            raise ValueError("unexpected serializer")
+        if meta.get("chunk_key_encoding", {}).get("name") != "default" or \
+                meta["chunk_key_encoding"].get("configuration", {}).get("separator", "/") != "/":
+            raise ValueError("unexpected chunk key encoding")
+        if meta.get("storage_transformers"):
+            raise ValueError("storage transformers")
+        self.decoder = None
+        if len(inner) == 2:
+            name = inner[1]["name"]
+            self.decoder = {"zstd": numcodecs.Zstd, "blosc": numcodecs.Blosc, "gzip": numcodecs.GZip}[name]()
+        elif len(inner) > 2:
+            raise ValueError("codec chain too long")
+        self.shard_shape = tuple(meta["chunk_grid"]["configuration"]["chunk_shape"])
+        self.chunk_shape = tuple(conf["chunk_shape"])
+        if self.shard_shape[1:] != self.shape[1:] or self.chunk_shape[1:] != self.shape[1:]:
+            raise ValueError("chunked along more than axis 0")
+        self.rows = self.chunk_shape[0]
+        self.per_shard = self.shard_shape[0] // self.rows
+        self.fill = np.array(meta.get("fill_value", 0), dtype=self.dtype)
+        self._index: dict[int, np.ndarray] = {}
+        self._fds: dict[int, int] = {}
+
+    def _fd(self, shard: int) -> int | None:
+        fd = self._fds.get(shard)
+        if fd is None:
+            path = self.dir / "c" / str(shard) / "/".join("0" * (len(self.shape) - 1))
+            try:
+                fd = os.open(path, os.O_RDONLY)
+            except FileNotFoundError:
+                return None
+            self._fds[shard] = fd
+        return fd
+
+    def _shard_index(self, shard: int, fd: int) -> np.ndarray:
+        idx = self._index.get(shard)
+        if idx is None:
+            n = 16 * self.per_shard
+            size = os.fstat(fd).st_size
+            raw = os.pread(fd, n + 4, size - n - 4) if size >= n + 4 else b""
+            if len(raw) != n + 4:
+                raise OSError(f"shard {shard} is truncated")
+            idx = np.frombuffer(raw[:n], dtype="<u8").reshape(self.per_shard, 2)
+            self._index[shard] = idx
+        return idx
+
+    def read_chunk(self, k: int) -> np.ndarray:
+        shard, local = divmod(k, self.per_shard)
+        rows = min(self.rows, self.shape[0] - k * self.rows)
+        fd = self._fd(shard)
+        if fd is None:
+            return np.full((rows,) + self.shape[1:], self.fill, dtype=self.dtype)
+        off, nbytes = (int(x) for x in self._shard_index(shard, fd)[local])
+        if off == _EMPTY and nbytes == _EMPTY:
+            return np.full((rows,) + self.shape[1:], self.fill, dtype=self.dtype)
+        buf = os.pread(fd, nbytes, off)
+        if len(buf) != nbytes:
+            raise OSError(f"chunk {k} is truncated")
+        raw = self.decoder.decode(buf) if self.decoder is not None else buf
+        arr = np.frombuffer(raw, dtype=self.dtype)
+        if arr.size != int(np.prod(self.chunk_shape)):
+            raise OSError(f"chunk {k} decodes to {arr.size} values, expected {int(np.prod(self.chunk_shape))}")
+        return arr.reshape(self.chunk_shape)[:rows]
+
+    def close(self) -> None:
+        for fd in self._fds.values():
+            try:
+                os.close(fd)
+            except OSError:
+                pass
+        self._fds.clear()
+        self._index.clear()
+
+
+class ZarrBackend:
+    format = "zarr"
+
+    def __init__(self, path: Path, fast: bool = True):
+        import zarr
+        self.path = Path(path)
+        try:
+            self.root = zarr.open_group(zarr.storage.LocalStore(str(self.path), read_only=True), mode="r")
+        except Exception as e:  # noqa: BLE001 - zarr raises many kinds
+            raise CloudaugError(f"{self.path}: cannot open as a Zarr v3 group ({type(e).__name__}: {e})") from None
+        self._fast_ok = fast
+        self._fast: dict[str, _ShardedChunks | None] = {}
+        self._arrays: dict | None = None
+
+    def attrs(self) -> dict:
+        return dict(self.root.attrs)
+
+    def _array_map(self) -> dict:
+        if self._arrays is None:
+            import warnings
+
+            import zarr
+            with warnings.catch_warnings():   # README.md (the card) is not a Zarr node
+                warnings.simplefilter("ignore")
+                members = self.root.members(max_depth=None)
+            self._arrays = {name: a for name, a in members if isinstance(a, zarr.Array)}
+        return self._arrays
+
+    def names(self) -> list[str]:
+        return sorted(self._array_map())
+
+    def _arr(self, name: str):
+        try:
+            return self._array_map()[name]
+        except KeyError:
+            raise CloudaugError(f"{self.path}: array {name} is missing") from None
+
+    def shape(self, name: str) -> tuple:
+        return tuple(self._arr(name).shape)
+
+    def dtype(self, name: str) -> np.dtype:
+        return np.dtype(self._arr(name).dtype)
+
+    def array_attrs(self, name: str) -> dict:
+        return dict(self._arr(name).attrs)
+
+    def chunk_rows(self, name: str) -> int:
+        a = self._arr(name)
+        chunks = getattr(a, "chunks", None) or a.shape
+        return max(1, int(chunks[0])) if len(chunks) else 1
+
+    def read(self, name: str, sel=slice(None)) -> np.ndarray:
+        return np.asarray(self._arr(name)[sel])
+
+    def read_chunk(self, name: str, k: int, reference: bool = False) -> np.ndarray:
+        if not reference and self._fast_ok:
+            fast = self._fast.get(name, False)
+            if fast is False:
+                fast = None
+                try:
+                    meta = json.loads((self.path / name / "zarr.json").read_text())
+                    fast = _ShardedChunks(self.path / name, meta)
+                except (ValueError, KeyError, OSError, TypeError):
+                    fast = None
+                self._fast[name] = fast
+            if fast is not None:
+                return fast.read_chunk(k)
+        rows = self.chunk_rows(name)
+        return np.asarray(self._arr(name)[k * rows:(k + 1) * rows])
+
+    def chunk_location(self, name: str, k: int) -> str:
+        """The file that holds chunk k (for error messages)."""
+        a = self._arr(name)
+        shards = getattr(a, "shards", None)
+        rows = self.chunk_rows(name)
+        per = (shards[0] // rows) if shards else 1
+        return str(Path(name) / "c" / str(k // per) / "/".join("0" * (len(a.shape) - 1))).rstrip("/")
+
+    def close(self) -> None:
+        for f in self._fast.values():
+            if f:
+                f.close()
+        self._fast.clear()
+
+
+class HDF5Backend:
+    format = "hdf5"
+
+    def __init__(self, path: Path):
+        import h5py
+        self.path = Path(path)
+        try:
+            self.f = h5py.File(self.path, "r")
+        except OSError as e:
+            msg = str(e)
+            if "truncated" in msg:
+                raise CloudaugError(f"{self.path}: HDF5 file is truncated ({msg})") from None
+            raise CloudaugError(f"{self.path}: cannot open as HDF5 ({msg})") from None
+
+    def attrs(self) -> dict:
+        raw = {k: self.f.attrs[k] for k in self.f.attrs.keys()}
+        out = {k: (v.decode() if isinstance(v, bytes) else v) for k, v in raw.items()}
+        json_keys = json.loads(out.pop("_json_keys", "[]"))
+        for k in json_keys:
+            if k in out:
+                out[k] = json.loads(out[k])
+        for k, v in out.items():
+            if isinstance(v, np.generic):
+                out[k] = v.item()
+        return out
+
+    def names(self) -> list[str]:
+        import h5py
+        names = []
+        self.f.visititems(lambda n, o: names.append(n) if isinstance(o, h5py.Dataset) else None)
+        return sorted(names)
+
+    def _ds(self, name: str):
+        import h5py
+        obj = self.f.get(name)
+        if not isinstance(obj, h5py.Dataset):
+            raise CloudaugError(f"{self.path}: array {name} is missing")
+        return obj
+
+    def shape(self, name: str) -> tuple:
+        return tuple(self._ds(name).shape)
+
+    def dtype(self, name: str) -> np.dtype:
+        return np.dtype(self._ds(name).dtype)
+
+    def array_attrs(self, name: str) -> dict:
+        out = {}
+        for k, v in self._ds(name).attrs.items():
+            v = v.decode() if isinstance(v, bytes) else v
+            if isinstance(v, str) and v[:1] in "{[":
+                try:
+                    v = json.loads(v)
+                except ValueError:
+                    pass
+            out[k] = v
+        return out
+
+    def chunk_rows(self, name: str) -> int:
+        ds = self._ds(name)
+        return max(1, int(ds.chunks[0])) if ds.chunks else max(1, int(ds.shape[0]) if ds.shape else 1)
+
+    def read(self, name: str, sel=slice(None)) -> np.ndarray:
+        ds = self._ds(name)
+        if ds.size == 0:
+            return np.zeros(ds.shape, dtype=ds.dtype)
+        return np.asarray(ds[sel])
+
+    def read_chunk(self, name: str, k: int, reference: bool = False) -> np.ndarray:
+        rows = self.chunk_rows(name)
+        return self.read(name, slice(k * rows, (k + 1) * rows))
+
+    def chunk_location(self, name: str, k: int) -> str:
+        ds = self._ds(name)
+        try:
+            info = ds.id.get_chunk_info_by_coord((k * self.chunk_rows(name),) + (0,) * (ds.ndim - 1))
+            return f"{name} chunk at byte {info.byte_offset} ({info.size} bytes)"
+        except Exception:  # noqa: BLE001
+            return name
+
+    def close(self) -> None:
+        try:
+            self.f.close()
+        except Exception:  # noqa: BLE001
+            pass
+
+
+def open_backend(path: Path, fmt: str | None = None):
+    fmt = fmt or detect_format(path)
+    return ZarrBackend(path) if fmt == "zarr" else HDF5Backend(path)
