@@ -1,0 +1,56 @@
+"""Model checkpoints: one self-describing dict per file, read back with weights_only=True.
+
+Every checkpoint is a plain dict of tensors, numbers, strings, lists and dicts (so
+``torch.load(weights_only=True)`` reads it without unpickling code) with a ``kind`` field:
+``cloudaug-pointnet`` for the point-cloud regressor, ``cloudaug-rgbcnn`` for the RGB
+baselines. Loading a file of another kind fails with a one-line CloudaugError.
+"""
+from __future__ import annotations
+
+import os
+import pickle
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from cloudaug import CloudaugError
+
+POINTNET_KIND = "cloudaug-pointnet"
+RGBCNN_KIND = "cloudaug-rgbcnn"
+KINDS = (POINTNET_KIND, RGBCNN_KIND)
+FORMAT_VERSION = 1
+
+
+def save_checkpoint(path: str | Path, payload: dict) -> Path:
+    """Write atomically (temp file + rename) so an interrupted run never leaves half a file."""
+    if payload.get("kind") not in KINDS:
+        raise ValueError(f"checkpoint kind must be one of {KINDS}, got {payload.get('kind')!r}")
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    torch.save(payload, tmp)
+    os.replace(tmp, path)
+    return path
+
+
+def load_checkpoint(path: str | Path, kind: str | tuple[str, ...] | None = None) -> dict[str, Any]:
+    """Read a cloudaug checkpoint; ``kind`` (one or several) restricts which kinds are accepted."""
+    path = Path(path)
+    if not path.is_file():
+        raise CloudaugError(f"{path}: no such model checkpoint")
+    try:
+        ckpt = torch.load(path, map_location="cpu", weights_only=True)
+    except (pickle.UnpicklingError, RuntimeError, EOFError, ValueError, AttributeError, TypeError) as e:
+        first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+        raise CloudaugError(f"{path}: not a cloudaug model checkpoint (cannot be read safely: {first[:160]})") from None
+    found = ckpt.get("kind") if isinstance(ckpt, dict) else None
+    if found is None:
+        raise CloudaugError(f"{path}: not a cloudaug model checkpoint (no 'kind' field)")
+    wanted = (kind,) if isinstance(kind, str) else tuple(kind or KINDS)
+    if found not in wanted:
+        raise CloudaugError(f"{path}: checkpoint kind is {found!r}, expected {' or '.join(repr(k) for k in wanted)}")
+    v = ckpt.get("format_version", 0)
+    if v > FORMAT_VERSION:
+        raise CloudaugError(f"{path}: checkpoint format version {v} is newer than this cloudaug reads ({FORMAT_VERSION}); upgrade cloudaug")
+    return ckpt

@@ -1,0 +1,184 @@
+"""PointNet steering regressor (Qi et al. 2017, as used by Müller et al. 2203.10662).
+
+A shared per-point MLP (64, 64, 64, 128, 1024) lifts every point to a 1024-d feature,
+max pooling over the points gives the global feature, and an MLP head (512, 256 -> 1)
+regresses the lateral offset Δx. The head ends in a scaled tanh, ``a · tanh(z)``, so the
+output is bounded to ±a metres (``out_scale``). Input (3×3) and feature (64×64)
+transforms (T-Nets) are optional.
+
+The shared MLP is written as ``nn.Linear`` over a (B, N, C) tensor rather than as
+``Conv1d`` over (B, C, N): the same maths (a 1×1 convolution is a matmul), but one large
+GEMM per layer that CPU oneDNN kernels — and bf16 autocast on AVX-512/AMX CPUs — run
+much faster (see benchmarks/bench_model.py and docs/model.md).
+"""
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+
+import torch
+from torch import nn
+
+
+@dataclass
+class PointNetConfig:
+    """Architecture of the regressor; stored in every checkpoint and rebuilt from it."""
+
+    mlp: tuple[int, ...] = (64, 64, 64, 128, 1024)   # shared per-point MLP; last = global feature
+    head: tuple[int, ...] = (512, 256)               # head hidden widths (then -> 1)
+    norm: str = "layer"          # layer | batch | none  (normalisation after each hidden layer)
+    dropout: float = 0.3         # before the last head layer (PointNet uses 0.3)
+    out_scale: float = 3.0       # a: output = a * tanh(z), bounded to ±a metres
+    input_scale: float = 0.05    # initial input normalisation (1 / max_depth) until the trainer
+                                 # sets per-axis mean/std from the training clouds
+    input_transform: bool = False    # 3x3 T-Net on the input points
+    feature_transform: bool = False  # kxk T-Net after the first shared layer(s)
+    feature_transform_after: int = 2  # apply the feature T-Net after this many shared layers
+
+    def to_dict(self) -> dict:
+        d = dataclasses.asdict(self)
+        d["mlp"] = list(self.mlp)
+        d["head"] = list(self.head)
+        return d
+
+    @staticmethod
+    def from_dict(d: dict) -> "PointNetConfig":
+        names = {f.name for f in dataclasses.fields(PointNetConfig)}
+        kw = {k: v for k, v in d.items() if k in names}
+        for k in ("mlp", "head"):
+            if k in kw:
+                kw[k] = tuple(int(x) for x in kw[k])
+        return PointNetConfig(**kw)
+
+
+NORMS = ("batch", "layer", "none")
+
+
+class PointNorm(nn.Module):
+    """Normalisation over the channel dim of a (B, N, C) or (B, C) tensor.
+
+    ``batch``: BatchNorm statistics over every point of the batch (as PointNet's BN after
+    a 1x1 conv); ``layer``: LayerNorm per point; ``none``: identity.
+    """
+
+    def __init__(self, c: int, kind: str):
+        super().__init__()
+        if kind not in NORMS:
+            raise ValueError(f"norm must be one of {NORMS}, got {kind!r}")
+        self.kind = kind
+        if kind == "batch":
+            self.norm = nn.BatchNorm1d(c)
+        elif kind == "layer":
+            self.norm = nn.LayerNorm(c)
+        else:
+            self.norm = nn.Identity()
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if self.kind == "batch" and x.dim() == 3:
+            B, N, C = x.shape
+            return self.norm(x.reshape(B * N, C)).reshape(B, N, C)
+        return self.norm(x)
+
+
+def shared_mlp(c_in: int, widths: tuple[int, ...], norm: str) -> nn.Sequential:
+    """Per-point MLP over (B, N, C): Linear -> norm -> ReLU for every width."""
+    layers: list[nn.Module] = []
+    for c in widths:
+        layers += [nn.Linear(c_in, c, bias=norm != "batch"), PointNorm(c, norm), nn.ReLU(inplace=True)]
+        c_in = c
+    return nn.Sequential(*layers)
+
+
+class TNet(nn.Module):
+    """Predicts a k×k transform from the points themselves (initialised to identity)."""
+
+    def __init__(self, k: int, norm: str, width: int = 1024):
+        super().__init__()
+        self.k = k
+        self.mlp = shared_mlp(k, (64, 128, width), norm)
+        self.head = nn.Sequential(
+            nn.Linear(width, 512, bias=norm != "batch"), PointNorm(512, norm), nn.ReLU(inplace=True),
+            nn.Linear(512, 256, bias=norm != "batch"), PointNorm(256, norm), nn.ReLU(inplace=True),
+            nn.Linear(256, k * k),
+        )
+        nn.init.zeros_(self.head[-1].weight)
+        nn.init.zeros_(self.head[-1].bias)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:  # x (B, N, k) -> (B, k, k)
+        g = self.mlp(x).amax(dim=1)
+        m = self.head(g).view(-1, self.k, self.k).float()
+        return m + torch.eye(self.k, device=x.device, dtype=m.dtype)
+
+
+class PointNet(nn.Module):
+    """(B, N, 3) camera-frame points (metres) -> (B,) Δx in metres, bounded to ±out_scale.
+
+    Invariant to the order of the points (shared MLP + max pooling). ``forward`` also
+    accepts (N, 3) for a single cloud and returns a 0-d tensor.
+    """
+
+    def __init__(self, cfg: PointNetConfig | None = None):
+        super().__init__()
+        cfg = cfg or PointNetConfig()
+        if len(cfg.mlp) < 1:
+            raise ValueError("PointNetConfig.mlp needs at least one layer")
+        self.cfg = cfg
+        n1 = min(cfg.feature_transform_after, len(cfg.mlp))
+        self.input_tnet = TNet(3, cfg.norm) if cfg.input_transform else None
+        self.mlp1 = shared_mlp(3, tuple(cfg.mlp[:n1]), cfg.norm)
+        c_mid = cfg.mlp[n1 - 1] if n1 > 0 else 3
+        self.feature_tnet = TNet(c_mid, cfg.norm) if cfg.feature_transform else None
+        self.mlp2 = shared_mlp(c_mid, tuple(cfg.mlp[n1:]), cfg.norm)
+        head: list[nn.Module] = []
+        c_in = cfg.mlp[-1]
+        for i, c in enumerate(cfg.head):
+            head += [nn.Linear(c_in, c, bias=cfg.norm != "batch"), PointNorm(c, cfg.norm), nn.ReLU(inplace=True)]
+            if i == len(cfg.head) - 1 and cfg.dropout > 0:
+                head.append(nn.Dropout(cfg.dropout))
+            c_in = c
+        head.append(nn.Linear(c_in, 1))
+        self.head = nn.Sequential(*head)
+        self.last_feature_transform: torch.Tensor | None = None
+        # per-axis input standardisation (points - mean) / std; saved in the state_dict
+        self.register_buffer("in_mean", torch.zeros(3))
+        self.register_buffer("in_std", torch.full((3,), 1.0 / cfg.input_scale))
+
+    @torch.no_grad()
+    def set_input_stats(self, mean: torch.Tensor, std: torch.Tensor) -> None:
+        """Standardise inputs per axis with these statistics (metres) of the training clouds."""
+        self.in_mean.copy_(torch.as_tensor(mean, dtype=torch.float32))
+        self.in_std.copy_(torch.as_tensor(std, dtype=torch.float32).clamp_min(1e-3))
+
+    def global_feature(self, points: torch.Tensor) -> torch.Tensor:
+        x = (points - self.in_mean.to(points.dtype)) / self.in_std.to(points.dtype)
+        if self.input_tnet is not None:
+            x = torch.bmm(x.float(), self.input_tnet(x)).to(x.dtype)
+        x = self.mlp1(x)
+        if self.feature_tnet is not None:
+            m = self.feature_tnet(x)
+            self.last_feature_transform = m
+            x = torch.bmm(x.to(m.dtype), m).to(x.dtype)
+        x = self.mlp2(x)
+        return x.amax(dim=1)
+
+    def logits(self, points: torch.Tensor) -> torch.Tensor:
+        """Pre-tanh output z (B,)."""
+        return self.head(self.global_feature(points)).squeeze(-1)
+
+    def forward(self, points: torch.Tensor) -> torch.Tensor:
+        single = points.dim() == 2
+        if single:
+            points = points.unsqueeze(0)
+        if points.dim() != 3 or points.shape[-1] != 3:
+            raise ValueError(f"PointNet expects (B, N, 3) or (N, 3) points, got {tuple(points.shape)}")
+        z = self.logits(points).float()
+        out = self.cfg.out_scale * torch.tanh(z)
+        return out[0] if single else out
+
+    def regularizer(self) -> torch.Tensor:
+        """PointNet's feature-transform loss ||I - A A^T||^2 (0 without a feature T-Net)."""
+        m = self.last_feature_transform
+        if m is None:
+            return torch.zeros(())
+        eye = torch.eye(m.shape[-1], device=m.device, dtype=m.dtype)
+        return ((eye - m @ m.transpose(1, 2)) ** 2).sum(dim=(1, 2)).mean()

@@ -1,0 +1,410 @@
+"""Training the PointNet regressor: profiles, the loop, validation, early stopping, checkpoint.
+
+``train_pointnet(dataset, out)`` takes a dataset path (read through ``cloudaug.data``) or
+any torch Dataset whose items are dicts ``{"points": (N, 3), "dx": ()}`` (or tuples
+``(points, dx, ...)``). Each epoch it trains with Adam on MSE(Δx), evaluates loss and MAE
+on the validation split, keeps the best weights (written to ``out`` on every improvement)
+and stops early after ``patience`` epochs without improvement.
+"""
+from __future__ import annotations
+
+import copy
+import dataclasses
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+import torch
+from torch.utils.data import DataLoader, Dataset
+
+from cloudaug import CloudaugError, __version__
+from cloudaug.config import CloudsConfig, Config, LabelsConfig, config_from_dict
+from cloudaug.model.checkpoint import FORMAT_VERSION, POINTNET_KIND, save_checkpoint
+from cloudaug.model.pointnet import PointNet, PointNetConfig
+
+
+@dataclass
+class TrainConfig:
+    num_points: int = 1024      # points fed per cloud (random subset of the stored N when smaller)
+    epochs: int = 8
+    batch_size: int = 32
+    lr: float = 1e-3
+    weight_decay: float = 0.0
+    min_lr_ratio: float = 0.05  # cosine schedule from lr down to lr * min_lr_ratio
+    patience: int = 3           # early stopping: epochs without a better val loss
+    bf16: bool = True           # bf16 autocast for the forward pass (CPU AVX-512/AMX, CUDA)
+    mirror: bool = False        # augmentation: mirror x (points x -> -x, dx -> -dx), p = 0.5
+    feature_transform_weight: float = 0.001
+    workers: int = 0            # DataLoader workers (0 = in-process; the CPU is usually shared)
+    seed: int = 0
+    device: str = "cpu"
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+@dataclass
+class Profile:
+    model: PointNetConfig
+    train: TrainConfig
+    note: str = ""
+
+
+PROFILES: dict[str, Profile] = {
+    "paper": Profile(
+        PointNetConfig(mlp=(64, 64, 64, 128, 1024), head=(512, 256), dropout=0.3),
+        TrainConfig(num_points=4096, epochs=40, batch_size=32, lr=1e-3, patience=6),
+        "the paper's PointNet: 1024-d global feature, 4096 points",
+    ),
+    "fast": Profile(
+        PointNetConfig(mlp=(64, 64, 64, 128, 256), head=(128, 64), dropout=0.0),
+        TrainConfig(num_points=1024, epochs=8, batch_size=32, lr=2e-3, patience=3),
+        "narrow PointNet for CPU runs: 256-d global feature, 1024 points, few epochs",
+    ),
+}
+
+
+def get_profile(name: str) -> Profile:
+    if name not in PROFILES:
+        raise CloudaugError(f"unknown model profile {name!r} (choose from {', '.join(PROFILES)})")
+    p = PROFILES[name]
+    return Profile(copy.deepcopy(p.model), copy.deepcopy(p.train), p.note)
+
+
+@dataclass
+class TrainResult:
+    path: Path
+    metrics: dict
+    model: PointNet = field(repr=False)
+
+
+# --------------------------------------------------------------------------- data
+
+def unpack_batch(batch: Any) -> tuple[torch.Tensor, torch.Tensor]:
+    """(points (B, N, 3) float32, dx (B,) float32) from a collated dict or tuple batch."""
+    if isinstance(batch, dict):
+        pts, dx = batch["points"], batch["dx"]
+    elif isinstance(batch, (tuple, list)):
+        pts, dx = batch[0], batch[1]
+    else:
+        raise TypeError(f"dataset items must be dicts with 'points' and 'dx' or tuples (points, dx, ...), got {type(batch)}")
+    pts = torch.as_tensor(pts).float()
+    dx = torch.as_tensor(dx).float().reshape(-1)
+    return pts, dx
+
+
+def subsample(points: torch.Tensor, n: int, gen: torch.Generator | None) -> torch.Tensor:
+    """A random subset of n points per cloud (all points when the cloud has <= n)."""
+    B, N, _ = points.shape
+    if n >= N:
+        return points
+    idx = torch.rand(B, N, generator=gen).argsort(dim=1)[:, :n]
+    return torch.gather(points, 1, idx.unsqueeze(-1).expand(B, n, 3))
+
+
+def input_stats(ds: Dataset, max_samples: int = 64) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per-axis mean and std (metres) of the points of up to max_samples evenly spread samples."""
+    idx = np.unique(np.linspace(0, len(ds) - 1, min(len(ds), max_samples)).round().astype(int))
+    pts = torch.cat([unpack_batch(ds[int(i)])[0].reshape(-1, 3) for i in idx])
+    return pts.mean(0), pts.std(0)
+
+
+def _attr(obj: Any, name: str) -> Any:
+    attrs = getattr(obj, "attrs", None)
+    if attrs is not None:
+        try:
+            if name in attrs:
+                return attrs[name]
+        except TypeError:
+            pass
+    return getattr(obj, name, None)
+
+
+def dataset_meta(path: str | Path) -> dict:
+    """Config, config hash and camera of a dataset on disk, through ``cloudaug.data.open_dataset``."""
+    from cloudaug.data import open_dataset  # noqa: PLC0415  (shards engineer's module)
+
+    r = open_dataset(path)
+    cfg = _attr(r, "config")
+    if isinstance(cfg, str):
+        import json
+        cfg = json.loads(cfg)
+    if isinstance(cfg, Config):
+        cfg = cfg.to_dict()
+    chash = _attr(r, "config_hash")
+    camera = None
+    try:  # first sequence's intrinsics and the stored frame size
+        cam = getattr(r, "camera", None)
+        if callable(cam):
+            camera = cam(0).to_dict()
+        else:
+            K = np.asarray(r["sequences/K"][0], dtype=np.float64)
+            fr = (cfg or {}).get("frames", {})
+            camera = {"fx": K[0, 0], "fy": K[1, 1], "cx": K[0, 2], "cy": K[1, 2],
+                      "width": int(fr.get("width", round(2 * K[0, 2]))), "height": int(fr.get("height", round(2 * K[1, 2])))}
+        camera = {k: (int(v) if k in ("width", "height") else float(v)) for k, v in camera.items()}
+    except Exception:  # noqa: BLE001  (a reader without camera info: the Steerer then needs one)
+        camera = None
+    close = getattr(r, "close", None)
+    if callable(close):
+        close()
+    return {"config": cfg, "config_hash": chash, "camera": camera, "path": str(path)}
+
+
+def open_splits(path: str | Path) -> tuple[Dataset, Dataset | None, Dataset | None, dict]:
+    from cloudaug.data import CloudDataset  # noqa: PLC0415
+
+    def split(name: str) -> Dataset | None:
+        try:
+            ds = CloudDataset(path, split=name)
+        except (KeyError, ValueError, CloudaugError):
+            return None
+        return ds if len(ds) > 0 else None
+
+    train = split("train")
+    if train is None:
+        raise CloudaugError(f"{path}: dataset has no training samples")
+    return train, split("val"), split("test"), dataset_meta(path)
+
+
+# --------------------------------------------------------------------------- loop
+
+def _autocast(device: str, enabled: bool):
+    dev = torch.device(device).type
+    return torch.autocast(dev, dtype=torch.bfloat16, enabled=enabled)
+
+
+@torch.no_grad()
+def evaluate(model: PointNet, loader: DataLoader, num_points: int, alpha: float, seed: int,
+             device: str = "cpu", bf16: bool = True) -> dict:
+    """MSE and MAE of Δx (m) and MAE of δ = atan(α Δx) (rad) over a loader, eval mode."""
+    was = model.training
+    model.eval()
+    gen = torch.Generator().manual_seed(seed)  # the same point subsets every epoch
+    se = ae = ase = 0.0
+    n = 0
+    for batch in loader:
+        pts, dx = unpack_batch(batch)
+        pts = subsample(pts, num_points, gen).to(device)
+        dx = dx.to(device)
+        with _autocast(device, bf16):
+            pred = model(pts)
+        pred = pred.float()
+        se += float(((pred - dx) ** 2).sum())
+        ae += float((pred - dx).abs().sum())
+        ase += float((torch.atan(alpha * pred) - torch.atan(alpha * dx)).abs().sum())
+        n += dx.numel()
+    model.train(was)
+    if n == 0:
+        return {"loss": float("nan"), "mae_m": float("nan"), "mae_steer_rad": float("nan"), "n": 0}
+    return {"loss": se / n, "mae_m": ae / n, "mae_steer_rad": ase / n, "n": n}
+
+
+def _resolve_meta(meta: dict | None) -> tuple[dict, CloudsConfig, LabelsConfig]:
+    meta = dict(meta or {})
+    cfg_dict = meta.get("config")
+    cfg = config_from_dict(cfg_dict) if cfg_dict else Config()
+    meta["config"] = cfg.to_dict()
+    return meta, cfg.clouds, cfg.labels
+
+
+def train_pointnet(
+    dataset: str | Path | Dataset,
+    out: str | Path,
+    *,
+    profile: str = "fast",
+    val: Dataset | None = None,
+    test: Dataset | None = None,
+    meta: dict | None = None,
+    epochs: int | None = None,
+    batch_size: int | None = None,
+    lr: float | None = None,
+    seed: int = 0,
+    model_overrides: dict | None = None,
+    train_overrides: dict | None = None,
+    progress: bool = True,
+    log: Callable[[str], None] | None = print,
+) -> TrainResult:
+    """Train a PointNet on a dataset (path or torch Dataset) and write the best checkpoint to ``out``.
+
+    With a path, the train/val/test splits and the dataset's config, config hash and
+    camera come from ``cloudaug.data``. With a Dataset, pass ``val``/``test`` Datasets
+    and ``meta={"config": Config.to_dict(), "config_hash": ..., "camera": Camera.to_dict()}``
+    (defaults: paper config, no hash, no camera). Without a val split, early stopping and
+    the best checkpoint follow the training loss.
+    """
+    from tqdm import tqdm
+
+    prof = get_profile(profile)
+    mcfg = dataclasses.replace(prof.model, **(model_overrides or {}))
+    tcfg = dataclasses.replace(prof.train, seed=int(seed), **(train_overrides or {}))
+    if epochs is not None:
+        tcfg.epochs = int(epochs)
+    if batch_size is not None:
+        tcfg.batch_size = int(batch_size)
+    if lr is not None:
+        tcfg.lr = float(lr)
+    if tcfg.epochs < 1 or tcfg.batch_size < 1 or tcfg.lr <= 0:
+        raise CloudaugError("epochs and batch size must be >= 1 and the learning rate > 0")
+
+    if isinstance(dataset, (str, Path)):
+        train_ds, val_ds, test_ds, file_meta = open_splits(dataset)
+        meta = {**file_meta, **(meta or {})}
+    else:
+        train_ds, val_ds, test_ds = dataset, val, test
+    meta, clouds_cfg, labels_cfg = _resolve_meta(meta)
+    if "input_scale" not in (model_overrides or {}):
+        mcfg.input_scale = 1.0 / float(clouds_cfg.max_depth)
+    alpha = labels_cfg.resolved_alpha()
+    device = tcfg.device
+    say = log or (lambda s: None)
+
+    torch.manual_seed(tcfg.seed)
+    np.random.seed(tcfg.seed % (2**32))
+    model = PointNet(mcfg)
+    mean, std = input_stats(train_ds)
+    model.set_input_stats(mean, std)
+    model = model.to(device)
+    opt = torch.optim.Adam(model.parameters(), lr=tcfg.lr, weight_decay=tcfg.weight_decay)
+    if len(train_ds) < 2:
+        raise CloudaugError("need at least 2 training samples")
+    drop_last = len(train_ds) > tcfg.batch_size and mcfg.norm == "batch"
+    bs = min(tcfg.batch_size, len(train_ds))
+    loader = DataLoader(train_ds, batch_size=bs, shuffle=True, drop_last=drop_last,
+                        num_workers=tcfg.workers, generator=torch.Generator().manual_seed(tcfg.seed))
+    eval_bs = max(bs, 64)
+    val_loader = DataLoader(val_ds, batch_size=eval_bs, num_workers=tcfg.workers) if val_ds is not None else None
+    steps_per_epoch = max(1, len(loader))
+    total_steps = tcfg.epochs * steps_per_epoch
+
+    def lr_at(step: int) -> float:
+        c = 0.5 * (1 + math.cos(math.pi * min(step, total_steps) / total_steps))
+        return tcfg.lr * (tcfg.min_lr_ratio + (1 - tcfg.min_lr_ratio) * c)
+
+    sub_gen = torch.Generator().manual_seed(tcfg.seed + 1)
+    aug_gen = torch.Generator().manual_seed(tcfg.seed + 2)
+    history: list[dict] = []
+    best: dict | None = None
+    best_state = None
+    bad = 0
+    step = 0
+    out = Path(out)
+
+    def payload(state, metrics) -> dict:
+        return {
+            "kind": POINTNET_KIND,
+            "format_version": FORMAT_VERSION,
+            "cloudaug_version": __version__,
+            "model_config": mcfg.to_dict(),
+            "state_dict": state,
+            "train_config": {**tcfg.to_dict(), "profile": profile},
+            "num_points": int(tcfg.num_points),
+            "dataset": {"path": meta.get("path"), "config_hash": meta.get("config_hash")},
+            "config_hash": meta.get("config_hash"),
+            "dataset_config": meta["config"],
+            "clouds": dataclasses.asdict(clouds_cfg),
+            "camera": meta.get("camera"),
+            "alpha": float(alpha),
+            "max_steer_rad": float(labels_cfg.max_steer_rad),
+            "metrics": metrics,
+        }
+
+    say(f"train: profile {profile} ({prof.note}); {len(train_ds)} train / "
+        f"{len(val_ds) if val_ds is not None else 0} val samples, {tcfg.num_points} points, "
+        f"batch {bs}, {tcfg.epochs} epochs, bf16 {'on' if tcfg.bf16 else 'off'}")
+    for epoch in range(1, tcfg.epochs + 1):
+        model.train()
+        t0 = time.perf_counter()
+        tot = 0.0
+        seen = 0
+        bar = tqdm(loader, desc=f"epoch {epoch}/{tcfg.epochs}", unit="batch", disable=not progress, leave=False)
+        for batch in bar:
+            pts, dx = unpack_batch(batch)
+            if pts.shape[0] < 2 and mcfg.norm == "batch":
+                continue
+            pts = subsample(pts, tcfg.num_points, sub_gen)
+            if tcfg.mirror:
+                flip = torch.rand(pts.shape[0], generator=aug_gen) < 0.5
+                sign = torch.where(flip, -1.0, 1.0)
+                pts = pts.clone()
+                pts[..., 0] *= sign[:, None]
+                dx = dx * sign
+            pts, dx = pts.to(device), dx.to(device)
+            for g in opt.param_groups:
+                g["lr"] = lr_at(step)
+            with _autocast(device, tcfg.bf16):
+                pred = model(pts)
+            loss = torch.mean((pred.float() - dx) ** 2)
+            if mcfg.feature_transform:
+                loss = loss + tcfg.feature_transform_weight * model.regularizer()
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            step += 1
+            tot += float(loss.detach()) * dx.numel()
+            seen += dx.numel()
+            bar.set_postfix(loss=f"{tot / max(seen, 1):.4f}")
+        bar.close()
+        dt = time.perf_counter() - t0
+        rec = {"epoch": epoch, "train_loss": tot / max(seen, 1), "lr": lr_at(step),
+               "seconds": dt, "samples_per_s": seen / dt if dt > 0 else float("nan")}
+        if val_loader is not None:
+            v = evaluate(model, val_loader, tcfg.num_points, alpha, tcfg.seed + 3, device, tcfg.bf16)
+            rec.update(val_loss=v["loss"], val_mae_m=v["mae_m"], val_mae_steer_rad=v["mae_steer_rad"])
+            score = v["loss"]
+        else:
+            score = rec["train_loss"]
+        history.append(rec)
+        improved = best is None or score < best["score"]
+        msg = (f"epoch {epoch}: train loss {rec['train_loss']:.4f}"
+               + (f", val loss {rec['val_loss']:.4f}, val MAE {rec['val_mae_m']:.3f} m / "
+                  f"{math.degrees(rec['val_mae_steer_rad']):.2f} deg" if val_loader is not None else "")
+               + f", {rec['samples_per_s']:.1f} samples/s" + (" *" if improved else ""))
+        say(msg)
+        if improved:
+            best = {"score": score, "epoch": epoch, **rec}
+            best_state = {k: v.detach().cpu().clone() for k, v in model.state_dict().items()}
+            bad = 0
+            save_checkpoint(out, payload(best_state, {"best_epoch": epoch, "history": history, "partial": True}))
+        else:
+            bad += 1
+            if bad >= tcfg.patience:
+                say(f"early stop: no improvement for {bad} epochs (best epoch {best['epoch']})")
+                break
+
+    model.load_state_dict(best_state)
+    metrics = {
+        "best_epoch": best["epoch"],
+        "epochs_run": len(history),
+        "stopped_early": len(history) < tcfg.epochs,
+        "train_loss": best["train_loss"],
+        "val_loss": best.get("val_loss"),
+        "val_mae_m": best.get("val_mae_m"),
+        "val_mae_steer_rad": best.get("val_mae_steer_rad"),
+        "train_samples": len(train_ds),
+        "val_samples": len(val_ds) if val_ds is not None else 0,
+        "history": history,
+    }
+    if test_ds is not None:
+        t = evaluate(model, DataLoader(test_ds, batch_size=eval_bs), tcfg.num_points, alpha, tcfg.seed + 4, device, tcfg.bf16)
+        metrics.update(test_loss=t["loss"], test_mae_m=t["mae_m"], test_mae_steer_rad=t["mae_steer_rad"],
+                       test_samples=t["n"])
+    metrics = {k: v for k, v in metrics.items() if v is not None}
+    save_checkpoint(out, payload(best_state, metrics))
+    say(f"saved {out} (best epoch {best['epoch']})")
+    model.eval()
+    return TrainResult(out, metrics, model)
+
+
+def load_pointnet(path: str | Path) -> tuple[PointNet, dict]:
+    """Rebuild the PointNet of a checkpoint (eval mode) and return it with the checkpoint dict."""
+    from cloudaug.model.checkpoint import load_checkpoint
+
+    ckpt = load_checkpoint(path, POINTNET_KIND)
+    model = PointNet(PointNetConfig.from_dict(ckpt["model_config"]))
+    model.load_state_dict(ckpt["state_dict"])
+    model.eval()
+    return model, ckpt

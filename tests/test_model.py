@@ -1,0 +1,205 @@
+"""PointNet, trainer, checkpoints and Steerer (cloudaug.model)."""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from cloudaug import CloudaugError
+from cloudaug.config import CloudsConfig, Config
+from cloudaug.geometry import Camera
+from cloudaug.model import (POINTNET_KIND, RGBCNN_KIND, PointNet, PointNetConfig, Steerer, load_checkpoint,
+                            load_pointnet, load_policy, save_checkpoint, train_pointnet)
+from cloudaug.model.train import subsample
+
+FAST = PointNetConfig(mlp=(16, 16, 32), head=(16,), dropout=0.0)
+
+
+class LaneClouds(torch.utils.data.Dataset):
+    """Two lane lines on the ground seen from a camera offset s; label dx = -s."""
+
+    def __init__(self, n: int, n_points: int = 128, seed: int = 0):
+        rng = np.random.default_rng(seed)
+        self.s = rng.uniform(-1.5, 1.5, n).astype(np.float32)
+        z = rng.uniform(2.0, 20.0, (n, n_points))
+        side = rng.integers(0, 2, (n, n_points)) * 2 - 1
+        x = side * 1.75 - self.s[:, None] + rng.normal(0, 0.05, (n, n_points))
+        y = np.full_like(z, 1.5) + rng.normal(0, 0.02, (n, n_points))
+        self.points = np.stack([x, y, z], -1).astype(np.float32)
+
+    def __len__(self):
+        return len(self.s)
+
+    def __getitem__(self, i):
+        return {"points": torch.from_numpy(self.points[i]), "dx": torch.tensor(-self.s[i])}
+
+
+def _meta():
+    cfg = Config()
+    cam = Camera.from_fov(160, 48, 90.0)
+    return {"config": cfg.to_dict(), "config_hash": cfg.hash(), "camera": cam.to_dict()}
+
+
+def _train(tmp_path, name="m.pt", seed=0, epochs=4, **kw):
+    return train_pointnet(LaneClouds(96, seed=1), tmp_path / name, profile="fast", val=LaneClouds(32, seed=2),
+                          meta=_meta(), epochs=epochs, batch_size=16, seed=seed, progress=False, log=None,
+                          model_overrides={"mlp": (32, 32, 64), "head": (32,)},
+                          train_overrides={"num_points": 128, "patience": 10, "lr": 3e-3}, **kw)
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    return _train(tmp_path_factory.mktemp("pn"), epochs=6)
+
+
+def test_pointnet_is_invariant_to_point_order():
+    torch.manual_seed(0)
+    for norm in ("batch", "layer"):
+        m = PointNet(PointNetConfig(mlp=(16, 16, 32), head=(16,), norm=norm, dropout=0.0,
+                                    input_transform=True, feature_transform=True, feature_transform_after=1)).eval()
+        x = torch.randn(3, 200, 3) * 5
+        perm = torch.randperm(200)
+        with torch.no_grad():
+            a, b = m(x), m(x[:, perm])
+            c = m(torch.randn(3, 200, 3) * 5)
+        assert torch.allclose(a, b, atol=1e-5)
+        assert not torch.allclose(a, c, atol=1e-4)  # not trivially constant
+
+
+def test_tanh_head_bounds_output_to_a():
+    a = 2.5
+    m = PointNet(PointNetConfig(mlp=(8, 16), head=(8,), dropout=0.0, out_scale=a)).eval()
+    x = torch.randn(4, 50, 3) * 100
+    with torch.no_grad():
+        m.head[-1].weight.mul_(1000.0)
+        assert torch.all(m(x).abs() <= a)
+        m.head[-1].weight.zero_()
+        m.head[-1].bias.fill_(50.0)
+        assert torch.allclose(m(x), torch.full((4,), a), atol=1e-5)
+        m.head[-1].bias.fill_(-50.0)
+        assert torch.allclose(m(x), torch.full((4,), -a), atol=1e-5)
+        m.head[-1].bias.fill_(0.1)
+        assert torch.allclose(m(x), torch.full((4,), a * math.tanh(0.1)), atol=1e-5)
+    assert m(x[0]).dim() == 0  # a single (N, 3) cloud
+
+
+def test_subsample_keeps_points_of_the_cloud():
+    x = torch.arange(2 * 10 * 3, dtype=torch.float32).reshape(2, 10, 3)
+    s = subsample(x, 4, torch.Generator().manual_seed(0))
+    assert s.shape == (2, 4, 3)
+    for b in range(2):
+        rows = {tuple(r.tolist()) for r in x[b]}
+        assert all(tuple(r.tolist()) in rows for r in s[b])
+        assert len({tuple(r.tolist()) for r in s[b]}) == 4  # without replacement
+    assert subsample(x, 20, None) is x
+
+
+def test_training_lowers_loss_and_writes_checkpoint(trained):
+    m = trained.metrics
+    var = float(np.var(-LaneClouds(32, seed=2).s))  # loss of predicting the mean
+    assert m["val_loss"] < 0.3 * var, m
+    assert m["history"][-1]["train_loss"] < m["history"][0]["train_loss"]
+    assert m["val_mae_m"] > 0 and m["val_mae_steer_rad"] > 0
+    ck = load_checkpoint(trained.path)
+    assert ck["kind"] == POINTNET_KIND
+    for key in ("model_config", "state_dict", "train_config", "config_hash", "clouds", "alpha", "metrics", "camera"):
+        assert key in ck
+    assert ck["config_hash"] == Config().hash()
+    assert ck["clouds"]["max_depth"] == 20.0 and ck["alpha"] == 0.5
+    model, _ = load_pointnet(trained.path)
+    for k, v in trained.model.state_dict().items():
+        assert torch.equal(v, model.state_dict()[k])
+
+
+def test_training_is_deterministic_for_a_seed(tmp_path):
+    a = _train(tmp_path, "a.pt", seed=3, epochs=2)
+    b = _train(tmp_path, "b.pt", seed=3, epochs=2)
+    c = _train(tmp_path, "c.pt", seed=4, epochs=2)
+    sa, sb, sc = (load_checkpoint(r.path)["state_dict"] for r in (a, b, c))
+    assert all(torch.equal(sa[k], sb[k]) for k in sa)
+    assert not all(torch.equal(sa[k], sc[k]) for k in sa)
+    assert a.metrics["val_loss"] == b.metrics["val_loss"]
+
+
+def test_checkpoint_of_another_kind_is_refused(tmp_path):
+    p = tmp_path / "rgb.pt"
+    save_checkpoint(p, {"kind": RGBCNN_KIND, "state_dict": {}})
+    with pytest.raises(CloudaugError) as e:
+        load_pointnet(p)
+    msg = str(e.value)
+    assert "\n" not in msg and "cloudaug-rgbcnn" in msg and "cloudaug-pointnet" in msg
+    q = tmp_path / "other.pt"
+    torch.save({"weights": torch.zeros(2)}, q)
+    with pytest.raises(CloudaugError, match="not a cloudaug model checkpoint"):
+        load_policy(q)
+    r = tmp_path / "junk.pt"
+    r.write_bytes(b"not a checkpoint at all")
+    with pytest.raises(CloudaugError, match="not a cloudaug model checkpoint"):
+        load_pointnet(r)
+    with pytest.raises(CloudaugError, match="no such model checkpoint"):
+        load_pointnet(tmp_path / "missing.pt")
+
+
+def _road_frame(cam: Camera, offset: float = 0.0):
+    """Ground plane 1.5 m below the camera, two white lane lines at x = ±1.75 - offset."""
+    H, W = cam.height, cam.width
+    v, u = np.mgrid[0:H, 0:W].astype(np.float64)
+    y = (v - cam.cy) / cam.fy
+    with np.errstate(divide="ignore"):
+        z = np.where(y > 1e-3, 1.5 / y, 0.0)
+    x = (u - cam.cx) / cam.fx * z
+    depth = np.where((z > 0) & (z < 80), z, 60.0).astype(np.float32)  # far wall above the horizon
+    rgb = np.full((H, W, 3), 90, np.uint8)
+    lines = (z > 0) & ((np.abs(x - (1.75 - offset)) < 0.12) | (np.abs(x + 1.75 + offset) < 0.12))
+    rgb[lines] = 250
+    return rgb, depth
+
+
+def test_steerer_on_a_road_frame_returns_a_bounded_command(trained):
+    from cloudaug.clouds import frame_cloud
+
+    steerer = load_policy(trained.path, depth="gt")
+    assert isinstance(steerer, Steerer)
+    cam = Camera.from_dict(load_checkpoint(trained.path)["camera"])
+    for offset in (-1.0, 0.0, 1.0):
+        rgb, depth = _road_frame(cam, offset)
+        steer = steerer(rgb, depth, np.eye(4))
+        assert math.isfinite(steer) and abs(steer) <= steerer.max_steer_rad
+        assert steerer.last["n_valid"] == len(frame_cloud(depth, rgb, cam, CloudsConfig()))
+        assert steerer.last["n_valid"] > 50
+    pts, n = steerer.cloud(*_road_frame(cam))
+    assert pts.shape == (128, 3) and np.all(pts[:, 2] <= 20.0)
+    # a frame twice the size (same camera geometry) is resized to the training frame size
+    rgb2, depth2 = _road_frame(cam.scaled(320, 96))
+    assert math.isfinite(steerer(rgb2, depth2))
+    # float RGB in [0, 1] is accepted
+    assert math.isfinite(steerer(rgb.astype(np.float32) / 255.0, depth))
+
+
+def test_steerer_clips_to_the_vehicle_limit_and_uses_depth_model(trained):
+    ck = load_checkpoint(trained.path)
+    steerer = Steerer.from_checkpoint(ck, depth="gt")
+    with torch.no_grad():
+        steerer.model.head[-1].weight.zero_()
+        steerer.model.head[-1].bias.fill_(20.0)   # dx -> out_scale (3 m): atan(0.5*3) > 0.6
+    rgb, depth = _road_frame(steerer.camera)
+    assert steerer(rgb, depth) == pytest.approx(0.6)
+    assert steerer.last["dx"] == pytest.approx(steerer.model.cfg.out_scale)
+
+    class FakeDepth:
+        calls = 0
+
+        def predict(self, img):
+            FakeDepth.calls += 1
+            return depth
+
+    s2 = Steerer.from_checkpoint(ck, depth="selfsup", depth_model=FakeDepth())
+    assert math.isfinite(s2(rgb, None)) and FakeDepth.calls == 1
+    with pytest.raises(CloudaugError, match="needs a depth model"):
+        Steerer.from_checkpoint(ck, depth="selfsup")
+    with pytest.raises(CloudaugError, match="needs a depth map"):
+        Steerer.from_checkpoint(ck, depth="gt")(rgb, None)
+    blank = np.full_like(rgb, 100)  # no edges -> no points -> straight ahead
+    assert Steerer.from_checkpoint(ck, depth="gt")(blank, depth) == 0.0
