@@ -135,7 +135,14 @@ class DatasetReader:
             self._cache.move_to_end(k)
             return c
         b = self._b()
-        c = b.read_chunk("samples/points", k)
+        try:
+            c = b.read_chunk("samples/points", k)
+        except CloudaugError:
+            raise
+        except Exception as e:  # noqa: BLE001 - decode / IO errors of a damaged file
+            r0 = k * self.chunk_rows
+            raise CloudaugError(f"{self.path}: samples/points[{r0}:{r0 + self.chunk_rows}] cannot be read "
+                                f"({type(e).__name__}: {e}); run `cloudaug validate` on it") from None
         self._cache[k] = c
         while len(self._cache) > self.cache_chunks:
             self._cache.popitem(last=False)

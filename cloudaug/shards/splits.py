@@ -122,14 +122,18 @@ def split_stats(arrays: dict, splits: dict[str, np.ndarray]) -> dict:
     """Per split: sample count, stats (mean, std, min, max, quantiles) of dx, steer,
     offset, n_valid, and of the x, y, z coordinates of the points."""
     out = {}
-    for name, idx in splits.items():
-        idx = np.asarray(idx, dtype=np.int64)
-        entry = {"count": int(len(idx))}
-        for key in ("dx", "steer", "offset", "n_valid"):
-            arr = arrays.get(f"samples/{key}")
-            if arr is not None:
-                entry[key] = _scalar_stats(np.asarray(arr)[idx])
-        if "samples/points" in arrays:
-            entry["xyz"] = _xyz_stats(arrays["samples/points"], idx)
-        out[name] = entry
+    with np.errstate(invalid="ignore", over="ignore"):
+        for name, idx in splits.items():
+            out[name] = _one_split_stats(arrays, np.asarray(idx, dtype=np.int64))
     return out
+
+
+def _one_split_stats(arrays: dict, idx: np.ndarray) -> dict:
+    entry = {"count": int(len(idx))}
+    for key in ("dx", "steer", "offset", "n_valid"):
+        arr = arrays.get(f"samples/{key}")
+        if arr is not None:
+            entry[key] = _scalar_stats(np.asarray(arr)[idx])
+    if "samples/points" in arrays:
+        entry["xyz"] = _xyz_stats(arrays["samples/points"], idx)
+    return entry

@@ -1,0 +1,427 @@
+"""Looking at a cloudaug dataset: summary (inspect), validate, show (figure), export_ply.
+
+Each function takes the dataset path; user-facing failures raise CloudaugError with one
+line naming the file and the problem.
+"""
+from __future__ import annotations
+
+import hashlib
+import os
+import zlib
+from pathlib import Path
+
+import numpy as np
+
+from cloudaug import CloudaugError
+from cloudaug.data import open_dataset
+from cloudaug.shards.schema import SCHEMA, SPLIT_NAMES, check_shapes, infer_dims
+from cloudaug.shards.splits import _scalar_stats
+from cloudaug.shards.writer import content_hash
+
+REQUIRED_ATTRS = ("format", "schema_version", "created", "versions", "config", "config_hash",
+                  "input_fingerprint", "conventions", "label", "quality", "splits", "stats",
+                  "content_hash")
+MAX_ABS_DX = 100.0       # m; any |dx| beyond this is a broken label
+MAX_ABS_OFFSET = 50.0    # m
+
+
+def _size_bytes(path: Path) -> int:
+    if path.is_file():
+        return path.stat().st_size
+    return sum((Path(dp) / f).stat().st_size for dp, _, fs in os.walk(path) for f in fs)
+
+
+# ----------------------------------------------------------------------------- summary
+
+def summary(path) -> dict:
+    """Everything `cloudaug inspect --json` prints: counts, arrays, splits, label and
+    n_valid stats, config, quality, storage and provenance."""
+    path = Path(path)
+    with open_dataset(path) as r:
+        a = r.attrs
+        b = r._b()
+        arrays = {n: {"shape": list(b.shape(n)), "dtype": str(b.dtype(n))} for n in b.names()}
+        splits = {s: {"count": int(len(r.split(s))),
+                      "frame_ranges": (a.get("splits") or {}).get("frame_ranges", {}).get(s, [])}
+                  for s in SPLIT_NAMES}
+        labels = {k: _scalar_stats(np.asarray(r[f"samples/{k}"])) for k in ("dx", "steer", "offset", "n_valid")}
+        offsets = np.asarray(r["samples/offset"])
+        per_offset = {}
+        for o in np.unique(offsets):
+            nv = np.asarray(r["samples/n_valid"])[offsets == o]
+            per_offset[f"{float(o):+.3f}"] = {"samples": int(len(nv)), "n_valid_mean": float(nv.mean()),
+                                              "n_valid_min": int(nv.min())}
+        return {
+            "path": str(path),
+            "format": r.format,
+            "schema_version": a.get("schema_version"),
+            "created": a.get("created"),
+            "versions": a.get("versions"),
+            "counts": {"samples": r.num_samples, "points_per_sample": r.num_points,
+                       "frames": int(b.shape("frames/T_wc")[0]), "sequences": int(b.shape("sequences/K")[0])},
+            "sequence_names": r.sequence_names,
+            "arrays": arrays,
+            "splits": splits,
+            "label": a.get("label"),
+            "labels": labels,
+            "per_offset": per_offset,
+            "split_stats": a.get("stats"),
+            "config": a.get("config"),
+            "config_hash": a.get("config_hash"),
+            "input_fingerprint": a.get("input_fingerprint"),
+            "content_hash": a.get("content_hash"),
+            "quality": a.get("quality") or {},
+            "storage": a.get("storage"),
+            "size_bytes": _size_bytes(path),
+        }
+
+
+def card(path) -> str:
+    with open_dataset(path) as r:
+        return r.card
+
+
+def format_summary(s: dict) -> str:
+    c = s["counts"]
+    lines = [f"{s['path']}: cloudaug dataset ({s['format']}, schema_version {s['schema_version']}, "
+             f"{s['size_bytes'] / 1e6:.1f} MB)",
+             f"  samples {c['samples']} x {c['points_per_sample']} points, frames {c['frames']}, "
+             f"sequences {c['sequences']} ({', '.join(s['sequence_names'])})",
+             "  splits: " + ", ".join(f"{k} {v['count']}" for k, v in s["splits"].items())]
+    for k, st in s["labels"].items():
+        if st["mean"] is None:
+            continue
+        lines.append(f"  {k:8s} mean {st['mean']:9.3f}  std {st['std']:8.3f}  min {st['min']:9.3f}  "
+                     f"max {st['max']:9.3f}")
+    lines.append("  n_valid per offset: " + ", ".join(
+        f"{o}: {v['n_valid_mean']:.0f} (min {v['n_valid_min']})" for o, v in s["per_offset"].items()))
+    lines.append(f"  config hash {s['config_hash']}")
+    lines.append(f"  input fingerprint {s['input_fingerprint']}")
+    lines.append(f"  created {s['created']} with cloudaug {(s['versions'] or {}).get('cloudaug')}")
+    for stage, q in (s["quality"] or {}).items():
+        if isinstance(q, dict):
+            flat = ", ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}"
+                             for k, v in q.items() if not isinstance(v, (dict, list)))
+            lines.append(f"  quality.{stage}: {flat}")
+    return "\n".join(lines)
+
+
+# ----------------------------------------------------------------------------- validate
+
+def _first(mask: np.ndarray) -> int:
+    return int(np.flatnonzero(mask.reshape(len(mask), -1).any(1) if mask.ndim > 1 else mask)[0])
+
+
+def _value_problems(name: str, x: np.ndarray, r0: int, ctx: dict) -> list[str]:
+    """Range checks of rows r0.. of array `name`; each problem names the first bad index."""
+    out = []
+    if len(x) == 0:
+        return out
+
+    def bad(mask, what):
+        if mask.any():
+            i = _first(mask)
+            out.append(f"{name}[{r0 + i}]: {what} ({int(mask.reshape(len(mask), -1).any(1).sum()) if mask.ndim > 1 else int(mask.sum())} rows)")
+
+    if x.dtype.kind == "f":
+        fin = ~np.isfinite(x)
+        bad(fin, "non-finite value")
+        if fin.any():
+            return out
+    if name == "samples/points":
+        bad(x[..., 2] < 0, "point behind the camera (z < 0)")
+        if ctx.get("max_depth"):
+            bad(x[..., 2] > ctx["max_depth"] * 1.001 + 1e-3, f"point beyond max_depth {ctx['max_depth']} m")
+    elif name == "samples/n_valid":
+        bad(x < 0, "negative n_valid")
+    elif name == "samples/dx":
+        bad(np.abs(x) > MAX_ABS_DX, f"|dx| > {MAX_ABS_DX} m")
+    elif name == "samples/steer":
+        bad(np.abs(x) >= np.pi / 2, "|steer| >= pi/2")
+        dx = ctx.get("dx")
+        if ctx.get("alpha") is not None and dx is not None:
+            want = np.arctan(ctx["alpha"] * dx[r0:r0 + len(x)].astype(np.float64))
+            ok = np.abs(x - want) <= 1e-4 + 1e-4 * np.abs(want)
+            if ctx.get("max_steer"):
+                ok |= np.abs(x - np.clip(want, -ctx["max_steer"], ctx["max_steer"])) <= 1e-4
+            bad(~ok, f"steer does not equal atan({ctx['alpha']} * dx)")
+    elif name == "samples/offset":
+        bad(np.abs(x) > MAX_ABS_OFFSET, f"|offset| > {MAX_ABS_OFFSET} m")
+    elif name == "samples/frame":
+        bad((x < 0) | (x >= ctx["F"]), f"frame index outside [0, {ctx['F']})")
+    elif name == "samples/sequence":
+        bad((x < 0) | (x >= ctx["Q"]), f"sequence index outside [0, {ctx['Q']})")
+    elif name == "frames/T_wc":
+        bad(np.abs(x[:, 3] - [0, 0, 0, 1]).max(1) > 1e-9, "last row is not [0, 0, 0, 1]")
+        R = x[:, :3, :3]
+        err = np.abs(np.einsum("nji,njk->nik", R, R) - np.eye(3)).max((1, 2))
+        bad((err > 1e-4) | (np.linalg.det(R) < 0), "rotation is not orthonormal with det +1")
+    elif name == "sequences/K":
+        bad(np.abs(x[:, 2] - [0, 0, 1]).max(1) > 1e-9, "last row is not [0, 0, 1]")
+        bad((x[:, 0, 0] <= 0) | (x[:, 1, 1] <= 0), "fx or fy <= 0")
+    elif name == "sequences/image_size":
+        bad((x <= 0).any(1), "height or width <= 0")
+    elif name.startswith("splits/"):
+        bad((x < 0) | (x >= ctx["S"]), f"sample index outside [0, {ctx['S']})")
+        if len(x) > 1:
+            bad(np.concatenate([[False], np.diff(x) <= 0]), "indices not strictly increasing")
+    return out
+
+
+def validate(path, checksums: bool = True) -> list[str]:
+    """Problems found in the dataset at `path` (empty list = valid). Checks the header
+    (format, schema_version), the schema (arrays, shapes, dtypes), every chunk's
+    readability and checksum, value ranges (finite values, label ranges, index ranges,
+    poses, intrinsics), splits (in range, disjoint, contiguous frame ranges) and the
+    content hash. Each problem names the array and the first index at fault."""
+    path = Path(path)
+    try:
+        reader = open_dataset(path)
+    except CloudaugError as e:
+        return [str(e)]
+    problems: list[str] = []
+    with reader:
+        a = reader.attrs
+        for k in REQUIRED_ATTRS:
+            if k not in a:
+                problems.append(f"root attributes: {k} missing")
+        b = reader._b()
+        try:
+            names = set(b.names())
+        except Exception as e:  # noqa: BLE001
+            return problems + [f"cannot list arrays ({type(e).__name__}: {e})"]
+        shapes = {n: b.shape(n) for n in names}
+        dtypes = {n: b.dtype(n) for n in names}
+        shape_problems = check_shapes(shapes, dtypes)
+        problems += shape_problems
+        bad_arrays = {p.split(":", 1)[0] for p in shape_problems}
+        dims = infer_dims(shapes)
+        label = a.get("label") or {}
+        cfg = a.get("config") or {}
+        alpha = label.get("alpha")
+        ctx = {"S": dims.S, "F": dims.F, "Q": dims.Q, "alpha": alpha,
+               "max_steer": ((cfg.get("labels") or {}).get("max_steer_rad") if alpha is not None else None),
+               "max_depth": (cfg.get("clouds") or {}).get("max_depth")}
+        sha = {}
+        data_ok = {}
+        for spec in SCHEMA:
+            name = spec.name
+            if name in bad_arrays or name not in names:
+                continue
+            ck = b.array_attrs(name).get("checksum")
+            if checksums and not isinstance(ck, dict):
+                problems.append(f"{name}: no checksum recorded")
+            rows = int(ck["chunk_rows"]) if isinstance(ck, dict) else b.chunk_rows(name)
+            n = shapes[name][0]
+            h = hashlib.sha256()
+            ok = True          # every chunk readable and matching its checksum
+            readable = True
+            keep = [] if name in ("samples/dx", "splits/train", "splits/val", "splits/test",
+                                  "samples/frame", "samples/sequence") else None
+            for k, r0 in enumerate(range(0, max(n, 1), rows)):
+                r1 = min(n, r0 + rows)
+                try:
+                    block = np.ascontiguousarray(b.read(name, slice(r0, r1)))
+                except Exception as e:  # noqa: BLE001 - any decode/IO error is a finding
+                    problems.append(f"{name}[{r0}:{r1}]: cannot be read from {b.chunk_location(name, k)} "
+                                    f"({type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''})")
+                    ok = readable = False
+                    continue
+                block = block.astype(block.dtype.newbyteorder("<"), copy=False)
+                mv = memoryview(block).cast("B") if block.size else b""
+                if checksums and isinstance(ck, dict):
+                    crcs = ck.get("crc32") or []
+                    got = zlib.crc32(mv) & 0xFFFFFFFF
+                    if k >= len(crcs) or crcs[k] != got:
+                        problems.append(f"{name}[{r0}:{r1}]: checksum mismatch in {b.chunk_location(name, k)}")
+                        ok = False
+                h.update(mv)
+                problems += _value_problems(name, block, r0, ctx)
+                if keep is not None:
+                    keep.append(block)
+            # readable data is still cross-checked (e.g. steer vs dx names the bad index)
+            if keep is not None and readable:
+                data_ok[name] = np.concatenate(keep) if keep else np.zeros(0, spec.np_dtype)
+                if name == "samples/dx":
+                    ctx["dx"] = data_ok[name]
+            if ok:
+                sha[name] = h.hexdigest()
+                if checksums and isinstance(ck, dict) and ck.get("sha256") != sha[name]:
+                    problems.append(f"{name}: sha256 mismatch (whole array)")
+        problems += _split_problems(data_ok)
+        if checksums and len(sha) == len(SCHEMA) and "content_hash" in a:
+            arrays = {s.name: {"dtype": s.dtype, "shape": list(shapes[s.name]), "sha256": sha[s.name]}
+                      for s in SCHEMA}
+            hashed = {"config_hash": a.get("config_hash"), "input_fingerprint": a.get("input_fingerprint"),
+                      "label": a.get("label"), "sequence_names": a.get("sequence_names")}
+            if content_hash(arrays, hashed) != a["content_hash"]:
+                problems.append("root attributes: content_hash does not match the arrays and metadata")
+    return problems
+
+
+def _split_problems(d: dict) -> list[str]:
+    out = []
+    if not all(f"splits/{s}" in d for s in SPLIT_NAMES):
+        return out
+    owner = {}
+    for s in SPLIT_NAMES:
+        for i in d[f"splits/{s}"].tolist():
+            if i in owner:
+                out.append(f"splits/{s}: sample {i} is also in splits/{owner[i]}")
+                return out
+            owner[i] = s
+    if "samples/frame" in d and "samples/sequence" in d:
+        fr, sq = d["samples/frame"], d["samples/sequence"]
+        ranges = {}
+        for s in SPLIT_NAMES:
+            idx = d[f"splits/{s}"]
+            idx = idx[(idx >= 0) & (idx < len(fr))]
+            for q in np.unique(sq[idx]):
+                f = fr[idx][sq[idx] == q]
+                ranges.setdefault(int(q), []).append((int(f.min()), int(f.max()), s))
+        for q, rs in ranges.items():
+            rs.sort()
+            for (a0, a1, s0), (b0, b1, s1) in zip(rs, rs[1:]):
+                if b0 <= a1:
+                    out.append(f"splits/{s1}: frames {b0}-{b1} of sequence {q} overlap splits/{s0} "
+                               f"frames {a0}-{a1} (splits must be contiguous frame ranges)")
+    return out
+
+
+# ----------------------------------------------------------------------------- show
+
+def _pick_sample(r, sample):
+    if sample is None:
+        off = np.asarray(r["samples/offset"])
+        cand = np.flatnonzero(off != 0)
+        cand = cand if len(cand) else np.arange(r.num_samples)
+        if not len(cand):
+            raise CloudaugError(f"{r.path}: dataset has no samples to show")
+        return int(cand[len(cand) // 2])
+    sample = int(sample)
+    if not 0 <= sample < r.num_samples:
+        raise CloudaugError(f"{r.path}: sample {sample} out of range (dataset has {r.num_samples} samples)")
+    return sample
+
+
+def show(path, out_png, sample: int | None = None) -> Path:
+    """One figure: BEV of the reference and synthetic camera trajectories over the frame
+    poses (synthetic camera = T_wc[frame] @ T_x(offset)), one sample's cloud in BEV and
+    projected into its camera, and the dx histogram per split."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    from cloudaug.geometry import T_x
+
+    out_png = Path(out_png)
+    with open_dataset(path) as r:
+        i = _pick_sample(r, sample)
+        s = r.sample(i)
+        T = np.asarray(r["frames/T_wc"])
+        frame = np.asarray(r["samples/frame"])
+        seq = np.asarray(r["samples/sequence"])
+        off = np.asarray(r["samples/offset"])
+        dx = np.asarray(r["samples/dx"])
+        splits = r.splits
+        names = r.sequence_names
+        lookahead = ((r.attrs.get("label") or {}).get("lookahead_m")
+                     or ((r.attrs.get("config") or {}).get("labels") or {}).get("lookahead_m"))
+
+    fig = Figure(figsize=(14, 10), dpi=100)
+    FigureCanvasAgg(fig)
+    ax = fig.subplots(2, 2)
+
+    # (a) trajectories, world x-z plane (OpenCV: y is down, so BEV is x right / z forward)
+    a0 = ax[0, 0]
+    for q in np.unique(seq):
+        fs = np.unique(frame[seq == q])
+        p = T[fs, :3, 3]
+        a0.plot(p[:, 0], p[:, 2], "k-", lw=1.5, label=f"reference {names[q] if q < len(names) else q}")
+    pairs = np.unique(np.stack([frame, off.astype(np.float64)], 1), axis=0) if len(frame) else np.zeros((0, 2))
+    pairs = pairs[pairs[:, 1] != 0]
+    if len(pairs):
+        Ts = T[pairs[:, 0].astype(int)] @ np.stack([T_x(o) for o in pairs[:, 1]])
+        sc = a0.scatter(Ts[:, 0, 3], Ts[:, 2, 3], c=pairs[:, 1], cmap="coolwarm", s=4, label="synthetic cameras")
+        fig.colorbar(sc, ax=a0, label="offset (m)")
+    Tc = s["T_wc"] @ T_x(float(s["offset"]))
+    a0.plot(Tc[0, 3], Tc[2, 3], "g*", ms=14, label=f"sample {i}")
+    a0.set_aspect("equal", adjustable="datalim")
+    a0.set_xlabel("world x (m)")
+    a0.set_ylabel("world z (m)")
+    a0.set_title("trajectories (BEV)")
+    a0.legend(loc="best", fontsize=8)
+
+    # (b) the sample's cloud in BEV of its own camera
+    pts = s["points"]
+    a1 = ax[0, 1]
+    sc = a1.scatter(pts[:, 0], pts[:, 2], c=-pts[:, 1], s=1, cmap="viridis")
+    fig.colorbar(sc, ax=a1, label="height -y (m)")
+    a1.plot(0, 0, "r^", ms=10, label="camera")
+    if lookahead:
+        a1.plot(float(s["dx"]), float(lookahead), "mo", ms=9, label=f"target dx={float(s['dx']):+.2f} m")
+    a1.set_aspect("equal", adjustable="datalim")
+    a1.set_xlabel("camera x (m)")
+    a1.set_ylabel("camera z (m)")
+    a1.set_title(f"sample {i}: frame {int(s['frame'])}, offset {float(s['offset']):+.2f} m, "
+                 f"n_valid {int(s['n_valid'])}")
+    a1.legend(loc="upper right", fontsize=8)
+
+    # (c) the cloud projected into its camera
+    K = s["K"]
+    h, w = (int(v) for v in s["image_size"])
+    z = pts[:, 2]
+    m = z > 1e-6
+    u = K[0, 0] * pts[m, 0] / z[m] + K[0, 2]
+    v = K[1, 1] * pts[m, 1] / z[m] + K[1, 2]
+    a2 = ax[1, 0]
+    sc = a2.scatter(u, v, c=z[m], s=1, cmap="turbo")
+    fig.colorbar(sc, ax=a2, label="depth z (m)")
+    a2.set_xlim(0, w)
+    a2.set_ylim(h, 0)
+    a2.set_aspect("equal")
+    a2.set_xlabel("u (px)")
+    a2.set_ylabel("v (px)")
+    a2.set_title(f"projected into its camera ({w}x{h})")
+
+    # (d) dx histogram per split
+    a3 = ax[1, 1]
+    finite = dx[np.isfinite(dx)]
+    bins = np.linspace(finite.min(), finite.max(), 41) if finite.size and finite.min() < finite.max() else 20
+    for name, idx in splits.items():
+        if len(idx):
+            a3.hist(dx[idx], bins=bins, alpha=0.5, label=f"{name} ({len(idx)})")
+    a3.axvline(float(s["dx"]), color="m", ls="--", label=f"sample {i}")
+    a3.set_xlabel("dx (m)")
+    a3.set_ylabel("samples")
+    a3.set_title("label dx per split")
+    a3.legend(fontsize=8)
+    fig.suptitle(str(path))
+    fig.tight_layout()
+    try:
+        fig.savefig(out_png)
+    except OSError as e:
+        raise CloudaugError(f"{out_png}: cannot write figure ({e.strerror or e})") from None
+    return out_png
+
+
+# ----------------------------------------------------------------------------- export
+
+def export_ply(path, sample: int, out) -> Path:
+    """Write sample `sample`'s cloud (in its camera frame) as a PLY file, coloured by depth."""
+    import open3d as o3d
+    from matplotlib import colormaps
+
+    out = Path(out)
+    with open_dataset(path) as r:
+        i = _pick_sample(r, sample)
+        pts = r.points(i).astype(np.float64)
+    pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts))
+    if len(pts):
+        z = pts[:, 2]
+        t = (z - z.min()) / max(float(np.ptp(z)), 1e-9)
+        pc.colors = o3d.utility.Vector3dVector(colormaps["turbo"](t)[:, :3])
+    if not out.parent.exists():
+        raise CloudaugError(f"{out}: folder {out.parent} does not exist")
+    if not o3d.io.write_point_cloud(str(out), pc):
+        raise CloudaugError(f"{out}: Open3D could not write the PLY file")
+    return out
