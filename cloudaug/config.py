@@ -105,6 +105,11 @@ class DepthConfig:
     source: str = "selfsup"     # selfsup | path to a folder of depth maps
     profile: str = "default"    # default | quality | fast
     scale: str = "median_sfm"   # median_sfm | camera_height | none
+    apply_scale: bool = False   # rescale by the scale check's factor (poses are metric already)
+    camera_height_m: float = 1.5  # for the camera_height scale check
+    steps: int | None = None    # training steps (None = the profile's)
+    time_budget_s: float | None = None  # stop training after this many seconds (None = no limit)
+    seed: int = 0
 
 
 @dataclass
@@ -131,8 +136,12 @@ class Config:
         return dataclasses.asdict(self)
 
     def hash(self) -> str:
-        """sha256 of the canonical JSON of the resolved config."""
-        blob = json.dumps(self.to_dict(), sort_keys=True, separators=(",", ":"))
+        """sha256 of the canonical JSON of the resolved config, less the storage-only
+        options (format, compression, shard size), which do not change a dataset's content."""
+        d = self.to_dict()
+        for k in STORAGE_ONLY:
+            d["output"].pop(k)
+        blob = json.dumps(d, sort_keys=True, separators=(",", ":"))
         return hashlib.sha256(blob.encode()).hexdigest()
 
     def validate(self) -> "Config":
@@ -153,6 +162,7 @@ class Config:
 
 
 FILL_IN_MODES = ("missing", "all", "none", "visible")
+STORAGE_ONLY = ("format", "compression", "samples_per_shard")
 
 
 def _coerce(value: Any, typ: Any, key: str) -> Any:
@@ -228,8 +238,10 @@ def parse_override(text: str) -> tuple[str, Any]:
     return k.strip(), yaml.safe_load(v)
 
 
-def load_config(path: str | Path | None = None, overrides: list[str] | dict | None = None) -> Config:
-    """Paper defaults, then the YAML file (if any), then overrides; validated."""
+def load_config(path: str | Path | None = None, overrides: list[str] | dict | None = None,
+                values: dict | None = None) -> Config:
+    """Paper defaults, then the YAML file (if any), then `overrides` ('key.sub=value'
+    strings or a dict), then `values` (dotted key -> value, None = unset); validated."""
     cfg = Config()
     if path is not None:
         path = Path(path)
@@ -248,6 +260,9 @@ def load_config(path: str | Path | None = None, overrides: list[str] | dict | No
     items = overrides.items() if isinstance(overrides, dict) else [parse_override(o) for o in (overrides or [])]
     for k, v in items:
         _apply(cfg, _nested(k, v))
+    for k, v in (values or {}).items():
+        if v is not None:
+            _apply(cfg, _nested(k, v))
     return cfg.validate()
 
 

@@ -19,6 +19,8 @@ def test_yaml_then_overrides_and_hash(tmp_path):
     assert c.trajectories.offset_list() == [-1.0, 0.5] and c.trajectories.fill_in == "all"
     assert c.hash() == load_config(p, ["clouds.max_depth=15", "trajectories.fill_in=all"]).hash()
     assert c.hash() != load_config(p).hash()
+    # storage options do not change the content, so not the hash
+    assert c.hash() == load_config(p, ["clouds.max_depth=15", "trajectories.fill_in=all", "output.format=hdf5"]).hash()
 
 
 @pytest.mark.parametrize("override,match", [

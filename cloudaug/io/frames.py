@@ -5,12 +5,16 @@ One `Sequence` comes out whatever the input kind; each input kind is one small r
 from __future__ import annotations
 
 import json
+import os
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import cv2
-import numpy as np
+# FFmpeg prints its own complaints about broken files straight to stderr; we report
+# those files ourselves in one line, so keep it quiet (must be set before opening).
+os.environ.setdefault("OPENCV_FFMPEG_LOGLEVEL", "-8")
+import cv2  # noqa: E402
+import numpy as np  # noqa: E402
 
 from cloudaug import CloudaugError
 from cloudaug.config import FramesConfig

@@ -1,0 +1,50 @@
+"""`cloudaug generate INPUT --out DATASET`: parse options into a Config, run the pipeline."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import click
+
+from cloudaug.config import load_config
+
+
+@click.command("generate")
+@click.argument("input_path", metavar="INPUT", type=click.Path(path_type=Path))
+@click.option("--out", required=True, type=click.Path(path_type=Path), help="Dataset path (.zarr folder or .h5 file).")
+@click.option("--format", "fmt", type=click.Choice(["zarr", "hdf5"]), default=None,
+              help="Storage format (default: from --out's suffix, else zarr).")
+@click.option("--config", "config_file", type=click.Path(path_type=Path), default=None, help="YAML config file.")
+@click.option("--work", type=click.Path(path_type=Path), default=None,
+              help="Work folder for cached stages (default: DATASET.work beside --out).")
+@click.option("--overwrite", is_flag=True, help="Replace an existing dataset at --out.")
+@click.option("--poses", default=None, help="'colmap' (visual odometry, default) or a KITTI/TUM pose file.")
+@click.option("--depth", default=None, help="'selfsup' (train on the video, default) or a folder of depth maps.")
+@click.option("--fov", type=float, default=None, help="Horizontal FOV in degrees when there is no intrinsics.json.")
+@click.option("--size", default=None, metavar="WxH", help="Stored frame size, e.g. 640x192.")
+@click.option("--max-frames", type=int, default=None, help="Use at most this many frames.")
+@click.option("--fill-in", type=click.Choice(["missing", "all", "none", "visible"]), default=None,
+              help="Fill-in mode of the trajectory synthesizer.")
+@click.option("--num-points", type=int, default=None, help="Points per sample.")
+@click.option("--seed", type=int, default=None)
+@click.option("--set", "overrides", multiple=True, metavar="KEY=VALUE",
+              help="Any config field, e.g. --set labels.lookahead_m=6 (repeatable).")
+@click.option("--quiet", is_flag=True, help="No progress bars.")
+def generate(input_path, out, fmt, config_file, work, overwrite, poses, depth, fov, size, max_frames,
+             fill_in, num_points, seed, overrides, quiet):
+    """Build a dataset from a video file or a folder of frames (see docs/user_guide.md)."""
+    from cloudaug.pipeline import generate as run
+
+    if fmt is None and out.suffix.lower() in (".h5", ".hdf5"):
+        fmt = "hdf5"
+    named = {"output.format": fmt, "poses.source": poses, "depth.source": depth, "frames.fov_deg": fov,
+             "frames.max_frames": max_frames, "trajectories.fill_in": fill_in,
+             "clouds.num_points": num_points, "seed": seed}
+    if size is not None:
+        try:
+            w, h = (int(v) for v in size.lower().split("x"))
+        except ValueError:
+            raise click.BadParameter(f"expected WxH like 640x192, got {size!r}", param_hint="--size") from None
+        named.update({"frames.width": w, "frames.height": h})
+    cfg = load_config(config_file, list(overrides), values=named)
+    path = run(input_path, out, cfg, work=work, overwrite=overwrite, progress=not quiet)
+    click.echo(f"wrote {path}")
