@@ -203,3 +203,22 @@ def test_steerer_clips_to_the_vehicle_limit_and_uses_depth_model(trained):
         Steerer.from_checkpoint(ck, depth="gt")(rgb, None)
     blank = np.full_like(rgb, 100)  # no edges -> no points -> straight ahead
     assert Steerer.from_checkpoint(ck, depth="gt")(blank, depth) == 0.0
+
+
+def test_steerer_on_a_simulator_frame(trained):
+    pytest.importorskip("cloudaug.sim.render")
+    from cloudaug.sim.render import Renderer
+    from cloudaug.sim.town import Town
+    from cloudaug.sim.vehicle import Vehicle, VehicleParams
+
+    town = Town("town01")
+    cam = Camera.from_fov(320, 96, 90.0)
+    veh = Vehicle.on_route(town.route("loop_ccw"), 10.0, VehicleParams())
+    T = veh.camera_pose()
+    rgb, depth = Renderer(town, cam).render(T)
+    steerer = load_policy(trained.path, depth="gt", camera=cam)
+    steer = steerer(rgb, depth, T)
+    assert math.isfinite(steer) and abs(steer) <= VehicleParams().max_steer
+    assert steerer.last["n_valid"] > 100  # the road's edges are seen
+    steerer.reset()
+    assert steerer(rgb, depth, T) == steer  # re-seeded resampling: same command

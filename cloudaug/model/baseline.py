@@ -268,7 +268,11 @@ class RGBPolicy:
     def __init__(self, model: RGBCNN, max_steer_rad: float):
         self.model = model.eval()
         self.max_steer_rad = float(max_steer_rad)
+        self.name = "rgbcnn"
         self.last: dict = {}
+
+    def reset(self) -> None:
+        self.last = {}
 
     @classmethod
     def from_checkpoint(cls, path: str | Path | dict) -> "RGBPolicy":

@@ -78,9 +78,16 @@ class Steerer:
         self.depth_mode = depth_mode
         self.frame_size = tuple(frame_size) if frame_size else None
         self.depth_scale = float(depth_scale)
-        self.rng = np.random.default_rng(seed)
+        self.seed = int(seed)
+        self.rng = np.random.default_rng(self.seed)
         self.bf16 = bool(bf16)
+        self.name = "pointnet"
         self.last: dict = {}
+
+    def reset(self) -> None:
+        """Start of an episode (called by cloudaug.sim.evaluate): re-seed the resampling."""
+        self.rng = np.random.default_rng(self.seed)
+        self.last = {}
 
     # ------------------------------------------------------------------ construction
     @classmethod

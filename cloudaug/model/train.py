@@ -22,6 +22,7 @@ from torch.utils.data import DataLoader, Dataset
 
 from cloudaug import CloudaugError, __version__
 from cloudaug.config import CloudsConfig, Config, LabelsConfig, config_from_dict
+from cloudaug.geometry import Camera
 from cloudaug.model.checkpoint import FORMAT_VERSION, POINTNET_KIND, save_checkpoint
 from cloudaug.model.pointnet import PointNet, PointNetConfig
 
@@ -112,62 +113,45 @@ def input_stats(ds: Dataset, max_samples: int = 64) -> tuple[torch.Tensor, torch
     return pts.mean(0), pts.std(0)
 
 
-def _attr(obj: Any, name: str) -> Any:
-    attrs = getattr(obj, "attrs", None)
-    if attrs is not None:
-        try:
-            if name in attrs:
-                return attrs[name]
-        except TypeError:
-            pass
-    return getattr(obj, name, None)
-
-
 def dataset_meta(path: str | Path) -> dict:
-    """Config, config hash and camera of a dataset on disk, through ``cloudaug.data.open_dataset``."""
-    from cloudaug.data import open_dataset  # noqa: PLC0415  (shards engineer's module)
+    """Config, config hash, camera and depth scale of a dataset on disk (``cloudaug.data``)."""
+    from cloudaug.data import open_dataset  # noqa: PLC0415
 
-    r = open_dataset(path)
-    cfg = _attr(r, "config")
-    if isinstance(cfg, str):
-        import json
-        cfg = json.loads(cfg)
-    if isinstance(cfg, Config):
-        cfg = cfg.to_dict()
-    chash = _attr(r, "config_hash")
-    camera = None
-    try:  # first sequence's intrinsics and the stored frame size
-        cam = getattr(r, "camera", None)
-        if callable(cam):
-            camera = cam(0).to_dict()
-        else:
+    with open_dataset(path) as r:
+        attrs = dict(r.attrs)
+        try:  # the first sequence's intrinsics and stored frame size
             K = np.asarray(r["sequences/K"][0], dtype=np.float64)
-            fr = (cfg or {}).get("frames", {})
-            camera = {"fx": K[0, 0], "fy": K[1, 1], "cx": K[0, 2], "cy": K[1, 2],
-                      "width": int(fr.get("width", round(2 * K[0, 2]))), "height": int(fr.get("height", round(2 * K[1, 2])))}
-        camera = {k: (int(v) if k in ("width", "height") else float(v)) for k, v in camera.items()}
-    except Exception:  # noqa: BLE001  (a reader without camera info: the Steerer then needs one)
-        camera = None
-    close = getattr(r, "close", None)
-    if callable(close):
-        close()
-    return {"config": cfg, "config_hash": chash, "camera": camera, "path": str(path)}
+            h, w = (int(x) for x in r["sequences/image_size"][0])
+            camera = Camera(K, w, h).to_dict()
+        except (KeyError, IndexError, CloudaugError):
+            camera = None
+    cfg = attrs.get("config") or {}
+    quality = attrs.get("quality") or {}
+    depth_q = quality.get("depth") or {}
+    return {"config": cfg, "config_hash": attrs.get("config_hash"), "camera": camera, "path": str(path),
+            "depth_scale": float(depth_q.get("scale_factor", 1.0) or 1.0)}
 
 
 def open_splits(path: str | Path) -> tuple[Dataset, Dataset | None, Dataset | None, dict]:
+    """CloudDatasets of a dataset's train/val/test splits (None when empty) and its metadata."""
     from cloudaug.data import CloudDataset  # noqa: PLC0415
 
     def split(name: str) -> Dataset | None:
-        try:
-            ds = CloudDataset(path, split=name)
-        except (KeyError, ValueError, CloudaugError):
-            return None
+        ds = CloudDataset(path, split=name)
         return ds if len(ds) > 0 else None
 
     train = split("train")
     if train is None:
         raise CloudaugError(f"{path}: dataset has no training samples")
     return train, split("val"), split("test"), dataset_meta(path)
+
+
+def _train_sampler(ds: Dataset, seed: int):
+    """Chunk-aware shuffling for on-disk datasets (each chunk decoded ~once per epoch)."""
+    if hasattr(ds, "chunk_rows") and hasattr(ds, "indices"):
+        from cloudaug.data import ChunkShuffleSampler  # noqa: PLC0415
+        return ChunkShuffleSampler(ds, seed=seed)
+    return None
 
 
 # --------------------------------------------------------------------------- loop
@@ -273,7 +257,8 @@ def train_pointnet(
         raise CloudaugError("need at least 2 training samples")
     drop_last = len(train_ds) > tcfg.batch_size and mcfg.norm == "batch"
     bs = min(tcfg.batch_size, len(train_ds))
-    loader = DataLoader(train_ds, batch_size=bs, shuffle=True, drop_last=drop_last,
+    sampler = _train_sampler(train_ds, tcfg.seed)
+    loader = DataLoader(train_ds, batch_size=bs, shuffle=sampler is None, sampler=sampler, drop_last=drop_last,
                         num_workers=tcfg.workers, generator=torch.Generator().manual_seed(tcfg.seed))
     eval_bs = max(bs, 64)
     val_loader = DataLoader(val_ds, batch_size=eval_bs, num_workers=tcfg.workers) if val_ds is not None else None
@@ -307,6 +292,7 @@ def train_pointnet(
             "dataset_config": meta["config"],
             "clouds": dataclasses.asdict(clouds_cfg),
             "camera": meta.get("camera"),
+            "depth_scale": float(meta.get("depth_scale", 1.0)),
             "alpha": float(alpha),
             "max_steer_rad": float(labels_cfg.max_steer_rad),
             "metrics": metrics,
@@ -317,6 +303,8 @@ def train_pointnet(
         f"batch {bs}, {tcfg.epochs} epochs, bf16 {'on' if tcfg.bf16 else 'off'}")
     for epoch in range(1, tcfg.epochs + 1):
         model.train()
+        if sampler is not None:
+            sampler.set_epoch(epoch)
         t0 = time.perf_counter()
         tot = 0.0
         seen = 0

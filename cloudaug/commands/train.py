@@ -1,0 +1,72 @@
+"""`cloudaug train DATASET --out MODEL.pt`: train the PointNet steering regressor (or, with
+`--model rgbcnn`, the supervised RGB baseline on `sim record` folders)."""
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import click
+
+from cloudaug import CloudaugError
+
+
+@click.command("train")
+@click.argument("inputs", nargs=-1, required=True, metavar="DATASET")
+@click.option("--out", "out", required=True, type=click.Path(dir_okay=False), help="Checkpoint to write (best epoch).")
+@click.option("--model", "model_kind", type=click.Choice(["pointnet", "rgbcnn"]), default="pointnet", show_default=True,
+              help="pointnet: a cloudaug dataset; rgbcnn: the RGB baseline on one or more `sim record` folders.")
+@click.option("--profile", type=click.Choice(["fast", "paper"]), default="fast", show_default=True,
+              help="fast: narrow net, 1024 points, few epochs (CPU); paper: the paper's PointNet, 4096 points.")
+@click.option("--epochs", type=int, default=None, help="Maximum epochs (default: the profile's).")
+@click.option("--batch-size", type=int, default=None, help="Batch size (default: the profile's).")
+@click.option("--lr", type=float, default=None, help="Adam learning rate (default: the profile's).")
+@click.option("--seed", type=int, default=0, show_default=True)
+@click.option("--patience", type=int, default=None, help="Early stopping: epochs without a better val loss.")
+@click.option("--points", "num_points", type=int, default=None, help="Points per cloud fed to the net.")
+@click.option("--bf16/--no-bf16", default=None, help="bf16 autocast (default on for pointnet).")
+@click.option("--mirror/--no-mirror", default=None, help="Mirror augmentation (x -> -x, label negated).")
+@click.option("--workers", type=int, default=None, help="DataLoader workers (default 0).")
+@click.option("--device", default=None, help="torch device (default cpu).")
+@click.option("--json", "as_json", is_flag=True, help="Print the final metrics as JSON.")
+@click.option("--quiet", is_flag=True, help="No progress bar or per-epoch lines.")
+def train_cmd(inputs, out, model_kind, profile, epochs, batch_size, lr, seed, patience, num_points, bf16, mirror,
+              workers, device, as_json, quiet):
+    """Train a steering model on DATASET and write the best checkpoint to --out.
+
+    Each epoch reports the validation loss (MSE of Δx, m²) and MAE (m and degrees of
+    steering) on the dataset's val split; training stops early when the val loss has not
+    improved for --patience epochs. The checkpoint keeps the dataset's config hash and
+    clouds config, so `Steerer` / `cloudaug sim eval` preprocess frames identically.
+    """
+    log = None if (quiet or as_json) else (lambda s: click.echo(s, err=True))
+    if model_kind == "rgbcnn":
+        from cloudaug.model.baseline import train_rgb_baseline
+        from cloudaug.model.checkpoint import load_checkpoint
+        path = train_rgb_baseline(list(inputs), out, profile=profile, seed=seed, epochs=epochs,
+                                  batch_size=batch_size, lr=lr, progress=not (quiet or as_json), log=log)
+        metrics = load_checkpoint(path)["metrics"]
+    else:
+        if len(inputs) != 1:
+            raise CloudaugError("train --model pointnet takes exactly one DATASET (merge datasets with 'cloudaug merge')")
+        src = Path(inputs[0])
+        if not src.exists():
+            raise CloudaugError(f"{src}: no such dataset")
+        from cloudaug.model.train import train_pointnet
+        overrides = {k: v for k, v in {"patience": patience, "num_points": num_points, "bf16": bf16,
+                                       "mirror": mirror, "workers": workers, "device": device}.items() if v is not None}
+        res = train_pointnet(src, out, profile=profile, epochs=epochs, batch_size=batch_size, lr=lr, seed=seed,
+                             train_overrides=overrides, progress=not (quiet or as_json), log=log)
+        path, metrics = res.path, res.metrics
+    if as_json:
+        click.echo(json.dumps({"checkpoint": str(path), "model": model_kind, "profile": profile,
+                               **{k: v for k, v in metrics.items() if k != "history"}}, indent=2))
+    else:
+        parts = [f"best epoch {metrics['best_epoch']}/{metrics['epochs_run']}"]
+        if "val_mae_m" in metrics:
+            parts.append(f"val MAE {metrics['val_mae_m']:.3f} m ({math.degrees(metrics['val_mae_steer_rad']):.2f} deg)")
+        if "val_mae_rad" in metrics:
+            parts.append(f"val MAE {math.degrees(metrics['val_mae_rad']):.2f} deg")
+        if "test_mae_m" in metrics:
+            parts.append(f"test MAE {metrics['test_mae_m']:.3f} m")
+        click.echo(f"wrote {path}: " + ", ".join(parts))
