@@ -1,0 +1,103 @@
+"""`cloudaug sim record` and `cloudaug sim eval`: the built-in driving simulator."""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import click
+
+from cloudaug import CloudaugError
+
+
+def _town_choice(name: str):
+    from cloudaug.sim import build_town
+    return build_town(name)          # UnknownTownError is a CloudaugError -> "error: ..." exit 2
+
+
+@click.group(name="sim")
+def sim() -> None:
+    """Built-in driving simulator: record drives, evaluate policies closed loop."""
+
+
+@sim.command("record")
+@click.option("--out", "out", required=True, type=click.Path(file_okay=False), help="Output folder (input layout + gt/).")
+@click.option("--town", default="town01", show_default=True, help="town01 | town02")
+@click.option("--route", default=None, help="loop_ccw (default) | loop_cw, optionally NAME@START_METRES.")
+@click.option("--start", type=float, default=None, help="Start arc length along the route (m); default: the town's record start.")
+@click.option("--frames", type=int, default=300, show_default=True, help="Frames to record (dt = 0.1 s).")
+@click.option("--seed", type=int, default=0, show_default=True, help="Seed of the injected steering noise.")
+@click.option("--noise", type=float, default=0.0, show_default=True,
+              help="Inject steering perturbations up to NOISE x max steering (the expert corrects; its command is recorded).")
+@click.option("--depth-format", type=click.Choice(["npy", "png16"]), default="npy", show_default=True)
+@click.option("--image-format", type=click.Choice(["png", "jpg"]), default="png", show_default=True)
+@click.option("--supersample", type=int, default=1, show_default=True, help="s x s rays per pixel for RGB.")
+@click.option("--overwrite", is_flag=True, help="Replace the frames of an existing recording.")
+def record_cmd(out, town, route, start, frames, seed, noise, depth_format, image_format, supersample, overwrite):
+    """Let the expert drive a route and write frames, intrinsics, timestamps and ground truth."""
+    from cloudaug.sim import record_drive
+    t = _town_choice(town)
+    if supersample < 1:
+        raise CloudaugError(f"--supersample must be at least 1, got {supersample}")
+    path = record_drive(out, town=t, frames=frames, seed=seed, noise=noise, route=route, start=start,
+                        depth_format=depth_format, image_format=image_format, supersample=supersample,
+                        overwrite=overwrite, progress=True)
+    meta = json.loads((path / "gt" / "sim.json").read_text())
+    click.echo(f"recorded {frames} frames of {t.name}/{meta['route']} (start {meta['start_s']:.1f} m) "
+               f"to {path} in {meta['seconds']:.1f} s")
+
+
+def _load_policy(spec: str, depth: str, depth_model: str | None):
+    if spec in ("expert", "straight"):
+        return spec
+    p = Path(spec)
+    if p.suffix != ".pt":
+        raise CloudaugError(f"POLICY must be 'expert', 'straight' or a trained model file (.pt), got {spec!r}")
+    if not p.is_file():
+        raise CloudaugError(f"model file not found: {spec}")
+    try:
+        from cloudaug.model import load_policy
+    except ImportError as e:
+        raise CloudaugError(f"evaluating a trained model needs cloudaug.model.load_policy, which is not "
+                            f"available in this build ({e})") from None
+    kw = {"depth": depth}
+    if depth_model:
+        kw["depth_model"] = depth_model
+    return load_policy(p, **kw)
+
+
+@sim.command("eval")
+@click.argument("policy")
+@click.option("--town", default="town01", show_default=True, help="town01 | town02")
+@click.option("--episodes", type=int, default=None, help="Episodes (default: one per fixed start of the town).")
+@click.option("--frames", type=int, default=135, show_default=True, help="Frames per episode (dt = 0.1 s).")
+@click.option("--noise", type=float, default=0.0, show_default=True,
+              help="Add U(-NOISE, NOISE) x max steering to every command.")
+@click.option("--seed", type=int, default=0, show_default=True)
+@click.option("--depth", type=click.Choice(["gt", "selfsup", "auto"]), default="gt", show_default=True,
+              help="Depth a trained model sees: the simulator's ground truth or a self-supervised network.")
+@click.option("--depth-model", type=click.Path(dir_okay=False), default=None, help="Depth network for --depth selfsup.")
+@click.option("--json", "as_json", is_flag=True, help="Print {'ratio_on_lane': mean, 'episodes': [...]} as JSON.")
+@click.option("--plot", type=click.Path(dir_okay=False), default=None, help="Draw the BEV paths over the road map (PNG).")
+def eval_cmd(policy, town, episodes, frames, noise, seed, depth, depth_model, as_json, plot):
+    """Run POLICY (expert | straight | MODEL.pt) closed loop; report the ratio on lane."""
+    from cloudaug.sim import evaluate, plot_eval
+    t = _town_choice(town)
+    pol = _load_policy(policy, depth, depth_model)
+    res = evaluate(pol, town=t, episodes=episodes, frames=frames, noise=noise, seed=seed)
+    res["policy"] = policy
+    if plot:
+        plot_eval(res, t, plot)
+    if as_json:
+        out = dict(res)
+        out["episodes"] = [{k: v for k, v in e.items() if k != "path"} for e in res["episodes"]]
+        click.echo(json.dumps(out, indent=2))
+        return
+    click.echo(f"{t.name}  policy={policy}  frames={frames}  noise={noise}  seed={seed}")
+    click.echo(f"{'ep':>3} {'route':<9} {'start_m':>8} {'on_lane':>8} {'ratio':>6}  collision")
+    for e in res["episodes"]:
+        col = f"frame {e['collision_frame']}" if e["collision"] else "-"
+        click.echo(f"{e['episode']:>3} {e['route']:<9} {e['start_s']:>8.1f} {e['on_lane_frames']:>8d} "
+                   f"{e['ratio_on_lane']:>6.3f}  {col}")
+    click.echo(f"ratio on lane: {res['ratio_on_lane']:.4f}")
+    if plot:
+        click.echo(f"plot: {plot}")
