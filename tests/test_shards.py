@@ -298,3 +298,14 @@ def test_split_stats(content):
     json.dumps(st)
     empty = split_stats(a, {"val": np.zeros(0, np.int64)})
     assert empty["val"]["count"] == 0 and empty["val"]["dx"]["mean"] is None
+
+
+@pytest.mark.parametrize("compression", ["none", "gzip", "lzf"])
+def test_hdf5_chunk_reads_match_h5py(tmp_path, content, compression):
+    from cloudaug.shards.reader import HDF5Backend
+    p = write_dataset(tmp_path / "d.h5", content, format="hdf5", chunk_samples=8, compression=compression)
+    b = HDF5Backend(p)
+    for k in range(-(-content.num_samples // 8)):
+        assert np.array_equal(b.read_chunk("samples/points", k), b.read_chunk("samples/points", k, reference=True))
+    assert (b._direct["/samples/points"] is not None) == (compression == "none")
+    b.close()

@@ -286,8 +286,38 @@ class HDF5Backend:
             return np.zeros(ds.shape, dtype=ds.dtype)
         return np.asarray(ds[sel])
 
+    def _direct_ok(self, ds) -> bool | None:
+        """For an unfiltered (or fletcher32-only) chunked dataset chunked along axis 0,
+        read chunks with read_direct_chunk: h5py's selection path costs ~4x a memcpy.
+        Returns None when not applicable, else whether a fletcher32 trailer is present."""
+        cached = getattr(self, "_direct", {}).get(ds.name)
+        if cached is not None or ds.name in getattr(self, "_direct", {}):
+            return cached
+        import h5py
+        self._direct = getattr(self, "_direct", {})
+        ok = None
+        try:
+            plist = ds.id.get_create_plist()
+            filters = [plist.get_filter(i)[0] for i in range(plist.get_nfilters())]
+            if (ds.chunks and tuple(ds.chunks[1:]) == tuple(ds.shape[1:]) and ds.dtype.byteorder in "<="
+                    and set(filters) <= {h5py.h5z.FILTER_FLETCHER32}):
+                ok = bool(filters)
+        except Exception:  # noqa: BLE001
+            ok = None
+        self._direct[ds.name] = ok
+        return ok
+
     def read_chunk(self, name: str, k: int, reference: bool = False) -> np.ndarray:
         rows = self.chunk_rows(name)
+        ds = self._ds(name)
+        trailer = None if reference else self._direct_ok(ds)
+        if trailer is not None and ds.size:
+            n = min(rows, ds.shape[0] - k * rows)
+            mask, raw = ds.id.read_direct_chunk((k * rows,) + (0,) * (ds.ndim - 1))
+            if mask == 0:
+                buf = memoryview(raw)[:-4] if trailer else memoryview(raw)
+                arr = np.frombuffer(buf, dtype=ds.dtype).reshape((rows,) + tuple(ds.shape[1:]))
+                return arr[:n]
         return self.read(name, slice(k * rows, (k + 1) * rows))
 
     def chunk_location(self, name: str, k: int) -> str:
