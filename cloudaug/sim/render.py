@@ -57,7 +57,7 @@ class Renderer:
         self._tri_mat = town.face_material.astype(np.int32)
         self._tri_attr = np.ascontiguousarray(np.concatenate(
             [town.face_basis, town.face_normals, np.zeros((len(town.face_normals), 1), np.float32)],
-            axis=1), dtype=np.float32)                          # (T, 12)
+            axis=1).T, dtype=np.float32)                        # (12, T)
         self._offset_flat = self.atlas.offset.ravel().astype(np.int32)
         self._inv_f = np.float32(1.0 / np.sqrt(cam.fx * cam.fy))
 
@@ -74,12 +74,11 @@ class Renderer:
         R = T_wc[:3, :3].astype(np.float32)
         rays = np.empty((len(x), 6), np.float32)
         rays[:, :3] = T_wc[:3, 3].astype(np.float32)
-        for k in range(3):   # world direction R @ (x, y, 1), component-wise (no BLAS)
-            np.multiply(x, R[k, 0], out=rays[:, 3 + k])
-            rays[:, 3 + k] += y * R[k, 1]
-            rays[:, 3 + k] += R[k, 2]
+        d = [x * R[k, 0] + y * R[k, 1] + R[k, 2] for k in range(3)]   # R @ (x, y, 1), no BLAS
+        for k in range(3):
+            rays[:, 3 + k] = d[k]
         ans = self.town.scene.cast_rays(o3d.core.Tensor.from_numpy(rays), nthreads=self.threads)
-        return ans["t_hit"].numpy(), ans["primitive_ids"].numpy(), rays
+        return ans["t_hit"].numpy(), ans["primitive_ids"].numpy(), d
 
     def _shade(self, T_wc, t, prim, rays):
         """Colour (N, 3) float32 of every ray; sky where t is inf."""
@@ -89,8 +88,7 @@ class Renderer:
         if len(hit) == 0:
             return col
         th = t[hit]
-        dh = np.take(rays, hit, axis=0)
-        dx, dy, dz = dh[:, 3], dh[:, 4], dh[:, 5]
+        dx, dy, dz = (np.take(c, hit) for c in rays)
         o = T_wc[:3, 3].astype(np.float32)
         px, py, pz = o[0] + dx * th, o[1] + dy * th, o[2] + dz * th
         pr = prim[hit]
@@ -98,10 +96,10 @@ class Renderer:
         g = np.flatnonzero(mat == tx.MAT_GROUND)
         if len(g):
             mat[g] = self.town.ground_material_xy(px[g], py[g])
-        b = np.take(self._tri_attr, pr, axis=0)            # tu, tv, ou, normal
-        u = px * b[:, 0] + py * b[:, 1] + pz * b[:, 2] + b[:, 6]
-        v = px * b[:, 3] + py * b[:, 4] + pz * b[:, 5]
-        nx, ny, nz = b[:, 8], b[:, 9], b[:, 10]
+        b = np.take(self._tri_attr, pr, axis=1)            # rows: tu, tv, ou, -, normal
+        u = px * b[0] + py * b[1] + pz * b[2] + b[6]
+        v = px * b[3] + py * b[4] + pz * b[5]
+        nx, ny, nz = b[8], b[9], b[10]
         ndotd = nx * dx + ny * dy + nz * dz
         dl = np.sqrt(dx * dx + dy * dy + dz * dz)
         cosi = np.maximum(np.abs(ndotd) / dl, 0.02)
