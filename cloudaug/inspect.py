@@ -304,6 +304,17 @@ def _pick_sample(r, sample):
     return sample
 
 
+def bev_basis(T_wc: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Two orthonormal world axes spanning the ground plane, seen from above: the plane is
+    normal to the cameras' mean up direction (-y in OpenCV camera axes)."""
+    up = -T_wc[:, :3, 1].mean(axis=0)
+    up /= np.linalg.norm(up)
+    ref = np.eye(3)[int(np.argmin(np.abs(up)))]          # the world axis least like up
+    e1 = ref - (ref @ up) * up
+    e1 /= np.linalg.norm(e1)
+    return e1, np.cross(up, e1)                         # right-handed, looking down
+
+
 def show(path, out_png, sample: int | None = None) -> Path:
     """One figure: BEV of the reference and synthetic camera trajectories over the frame
     poses (synthetic camera = T_wc[frame] @ T_x(offset)), one sample's cloud in BEV and
@@ -331,23 +342,26 @@ def show(path, out_png, sample: int | None = None) -> Path:
     FigureCanvasAgg(fig)
     ax = fig.subplots(2, 2)
 
-    # (a) trajectories, world x-z plane (OpenCV: y is down, so BEV is x right / z forward)
+    # (a) trajectories seen from above. The world frame is the input's own (the simulator's
+    # is z-up, COLMAP's arbitrary), so "above" is the cameras' mean up direction (-y).
+    e1, e2 = bev_basis(T)
     a0 = ax[0, 0]
     for q in np.unique(seq):
         fs = np.unique(frame[seq == q])
         p = T[fs, :3, 3]
-        a0.plot(p[:, 0], p[:, 2], "k-", lw=1.5, label=f"reference {names[q] if q < len(names) else q}")
+        a0.plot(p @ e1, p @ e2, "k-", lw=1.5, label=f"reference {names[q] if q < len(names) else q}")
     pairs = np.unique(np.stack([frame, off.astype(np.float64)], 1), axis=0) if len(frame) else np.zeros((0, 2))
     pairs = pairs[pairs[:, 1] != 0]
     if len(pairs):
         Ts = T[pairs[:, 0].astype(int)] @ np.stack([T_x(o) for o in pairs[:, 1]])
-        sc = a0.scatter(Ts[:, 0, 3], Ts[:, 2, 3], c=pairs[:, 1], cmap="coolwarm", s=4, label="synthetic cameras")
+        sc = a0.scatter(Ts[:, :3, 3] @ e1, Ts[:, :3, 3] @ e2, c=pairs[:, 1], cmap="coolwarm", s=4,
+                        label="synthetic cameras")
         fig.colorbar(sc, ax=a0, label="offset (m)")
     Tc = s["T_wc"] @ T_x(float(s["offset"]))
-    a0.plot(Tc[0, 3], Tc[2, 3], "g*", ms=14, label=f"sample {i}")
+    a0.plot(Tc[:3, 3] @ e1, Tc[:3, 3] @ e2, "g*", ms=14, label=f"sample {i}")
     a0.set_aspect("equal", adjustable="datalim")
-    a0.set_xlabel("world x (m)")
-    a0.set_ylabel("world z (m)")
+    a0.set_xlabel("ground axis 1 (m)")
+    a0.set_ylabel("ground axis 2 (m)")
     a0.set_title("trajectories (BEV)")
     a0.legend(loc="best", fontsize=8)
 
