@@ -85,6 +85,15 @@ def test_tanh_head_bounds_output_to_a():
     assert m(x[0]).dim() == 0  # a single (N, 3) cloud
 
 
+def test_output_bound_covers_the_training_labels():
+    from cloudaug.model.train import auto_out_scale, train_labels
+    assert auto_out_scale(np.array([0.5, -3.9]), 3.0) == 5.0  # 1.2 * 3.9 = 4.68 -> 5.0
+    assert auto_out_scale(np.array([0.5, 1.0]), 3.0) == 3.0
+    assert auto_out_scale(None, 3.0) == 3.0
+    ds = LaneClouds(10)
+    assert np.allclose(train_labels(ds), -ds.s)
+
+
 def test_subsample_keeps_points_of_the_cloud():
     x = torch.arange(2 * 10 * 3, dtype=torch.float32).reshape(2, 10, 3)
     s = subsample(x, 4, torch.Generator().manual_seed(0))

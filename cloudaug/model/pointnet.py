@@ -28,7 +28,8 @@ class PointNetConfig:
     head: tuple[int, ...] = (512, 256)               # head hidden widths (then -> 1)
     norm: str = "layer"          # layer | batch | none  (normalisation after each hidden layer)
     dropout: float = 0.3         # before the last head layer (PointNet uses 0.3)
-    out_scale: float = 3.0       # a: output = a * tanh(z), bounded to ±a metres
+    out_scale: float = 3.0       # a: output = a * tanh(z), bounded to ±a metres (the trainer
+                                 # raises it to >= 1.2 x the largest training |Δx|)
     input_scale: float = 0.05    # initial input normalisation (1 / max_depth) until the trainer
                                  # sets per-axis mean/std from the training clouds
     input_transform: bool = False    # 3x3 T-Net on the input points

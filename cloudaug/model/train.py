@@ -113,6 +113,25 @@ def input_stats(ds: Dataset, max_samples: int = 64) -> tuple[torch.Tensor, torch
     return pts.mean(0), pts.std(0)
 
 
+def train_labels(ds: Dataset, max_items: int = 20000) -> np.ndarray | None:
+    """The Δx labels of a training set: read from a CloudDataset's label arrays directly,
+    or by iterating a (small) generic Dataset; None when too large to scan."""
+    scal = getattr(ds, "_scalars", None)
+    if isinstance(scal, dict) and "dx" in scal and hasattr(ds, "indices"):
+        return np.asarray(scal["dx"])[np.asarray(ds.indices)]
+    if len(ds) > max_items:
+        return None
+    return np.concatenate([unpack_batch(ds[i])[1].numpy() for i in range(len(ds))])
+
+
+def auto_out_scale(dx: np.ndarray | None, minimum: float) -> float:
+    """a for a·tanh: at least `minimum`, and >= 1.2 x the largest |Δx| of the training
+    labels (rounded up to 0.5 m) so that tanh never has to saturate to fit a label."""
+    if dx is None or len(dx) == 0:
+        return float(minimum)
+    return float(max(minimum, math.ceil(1.2 * float(np.abs(dx).max()) * 2.0) / 2.0))
+
+
 def dataset_meta(path: str | Path) -> dict:
     """Config, config hash, camera and depth scale of a dataset on disk (``cloudaug.data``)."""
     from cloudaug.data import open_dataset  # noqa: PLC0415
@@ -242,6 +261,8 @@ def train_pointnet(
     meta, clouds_cfg, labels_cfg = _resolve_meta(meta)
     if "input_scale" not in (model_overrides or {}):
         mcfg.input_scale = 1.0 / float(clouds_cfg.max_depth)
+    if "out_scale" not in (model_overrides or {}):
+        mcfg.out_scale = auto_out_scale(train_labels(train_ds), mcfg.out_scale)
     alpha = labels_cfg.resolved_alpha()
     device = tcfg.device
     say = log or (lambda s: None)
@@ -300,7 +321,7 @@ def train_pointnet(
 
     say(f"train: profile {profile} ({prof.note}); {len(train_ds)} train / "
         f"{len(val_ds) if val_ds is not None else 0} val samples, {tcfg.num_points} points, "
-        f"batch {bs}, {tcfg.epochs} epochs, bf16 {'on' if tcfg.bf16 else 'off'}")
+        f"batch {bs}, {tcfg.epochs} epochs, bf16 {'on' if tcfg.bf16 else 'off'}, output bound ±{mcfg.out_scale:g} m")
     for epoch in range(1, tcfg.epochs + 1):
         model.train()
         if sampler is not None:
