@@ -119,6 +119,7 @@ class OutputConfig:
     compression: str = "zstd"
     val_fraction: float = 0.1
     test_fraction: float = 0.1
+    split_by: str = "frames"    # frames: contiguous frame ranges per sequence | sequence: whole sequences
 
 
 @dataclass
@@ -154,6 +155,8 @@ class Config:
             raise ConfigError("clouds.max_depth must be > 0")
         if self.labels.lookahead_m <= 0:
             raise ConfigError("labels.lookahead_m must be > 0")
+        if self.output.split_by not in ("frames", "sequence"):
+            raise ConfigError(f"output.split_by: {self.output.split_by!r} (frames or sequence)")
         if self.output.format not in ("zarr", "hdf5"):
             raise ConfigError(f"output.format: unknown format {self.output.format!r} (zarr or hdf5)")
         if self.frames.width < 8 or self.frames.height < 8:

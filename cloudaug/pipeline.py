@@ -1,16 +1,19 @@
-"""`cloudaug generate`: one drive -> one dataset, as data flowing one way:
+"""`cloudaug generate`: drives -> one dataset, as data flowing one way:
 
     decode -> poses -> depth -> edge clouds -> trajectories -> labels -> shards
 
-Each stage is a plain function over numpy arrays. The stages that cost minutes (SfM,
-depth training) cache their results in the work folder (`DATASET.work/` unless named),
-so an interrupted or repeated run resumes; the dataset itself is written to a temporary
-path and moved into place only when complete.
+Each stage is a plain function over numpy arrays. Per drive, `prepare_drive` runs the
+stages that cost minutes (SfM, depth training; cached in the work folder, `DATASET.work/`
+unless named, so a re-run resumes); `synthesize_batch` turns batches of base frames into
+part files; `merge_parts` joins them and the writer moves the dataset into place only
+when complete. Both run on an executor (`cloudaug.executor`: local or Ray).
 """
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
+import os
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -24,19 +27,6 @@ from cloudaug.clouds import frame_cloud
 from cloudaug.config import Config
 from cloudaug.io.frames import Sequence, frames_folder, list_frame_files, load_sequence
 from cloudaug.labels import delta_x_for_offsets, lookahead_targets, steering_from_dx
-
-
-@dataclass
-class Samples:
-    """Synthesized samples of one drive, ready for the shard writer."""
-
-    points: np.ndarray      # (S, N, 3) float32
-    n_valid: np.ndarray     # (S,) int32
-    dx: np.ndarray          # (S,) float32
-    steer: np.ndarray       # (S,) float32
-    offset: np.ndarray      # (S,) float32
-    frame: np.ndarray       # (S,) int32
-    report: dict = field(default_factory=dict)
 
 
 def input_fingerprint(path: Path) -> str:
@@ -62,45 +52,6 @@ def edge_clouds(seq: Sequence, depth: np.ndarray, cfg: Config, progress: bool = 
             for i in tqdm(range(len(seq)), desc="clouds", unit="frame", disable=not progress)]
 
 
-def synthesize_drive(clouds: list[np.ndarray], T_wc: np.ndarray, seq: Sequence, cfg: Config,
-                     depth: np.ndarray | None = None, progress: bool = True) -> Samples:
-    """Every base frame with a look-ahead target x every offset (reference s = 0 first)."""
-    tc, lc = cfg.trajectories, cfg.labels
-    offsets = ([0.0] if tc.include_reference else []) + [s for s in tc.offset_list()
-                                                        if not (tc.include_reference and s == 0.0)]
-    motions = lateral_motions(offsets)
-    targets = lookahead_targets(T_wc, lc.lookahead_m)
-    drive = Drive(clouds, T_wc, seq.camera, depth if tc.fill_in == "visible" else None)
-    alpha = lc.resolved_alpha()
-    bases = np.flatnonzero(targets.valid)
-    S, N = len(bases) * len(offsets), cfg.clouds.num_points
-    points = np.empty((S, N, 3), np.float32)
-    n_valid = np.empty(S, np.int32)
-    dx = np.empty(S, np.float32)
-    for j, b in enumerate(tqdm(bases, desc="trajectories", unit="frame", disable=not progress)):
-        out = synthesize_frame(drive, int(b), motions, cfg.clouds, tc, seed=cfg.seed)
-        rows = slice(j * len(offsets), (j + 1) * len(offsets))
-        points[rows] = np.stack([p for p, _ in out])
-        n_valid[rows] = [n for _, n in out]
-        dx[rows] = delta_x_for_offsets(T_wc[b], motions, targets.position_w[b])
-    offset = np.tile(np.asarray(offsets, np.float32), len(bases))
-    frame = np.repeat(bases.astype(np.int32), len(offsets))
-    steer = steering_from_dx(dx, alpha).astype(np.float32)
-    per_offset = {}
-    for s in offsets:
-        nv = n_valid[offset == np.float32(s)]
-        if len(nv):
-            per_offset[f"{s:+.3f}"] = {"mean": float(nv.mean()), "min": int(nv.min()),
-                                       "p05": float(np.percentile(nv, 5)), "empty": int((nv == 0).sum())}
-    report = {
-        "samples": int(S), "base_frames": int(len(bases)), "offsets": [float(s) for s in offsets],
-        "frames_dropped": {"no_lookahead_target": int((~targets.valid).sum())},
-        "fill_in": tc.fill_in, "alpha": alpha, "n_valid_per_offset": per_offset,
-        "under_filled_samples": int((n_valid < N).sum()),
-    }
-    return Samples(points, n_valid, dx, steer, offset, frame, report)
-
-
 def _depth_stage(seq: Sequence, T_wc: np.ndarray, points_world, cfg: Config, work: Path, progress: bool):
     from cloudaug.depth import depth_metrics, estimate_depth
     res = estimate_depth(seq, T_wc, cfg.depth, work / "depth", points_world=points_world, progress=progress)
@@ -124,69 +75,301 @@ def _poses_stage(seq: Sequence, cfg: Config, work: Path, progress: bool):
     return res.T_wc, res.points_world, quality
 
 
-def generate(input_path: str | Path, out: str | Path, cfg: Config, work: str | Path | None = None,
-             overwrite: bool = False, progress: bool = True) -> Path:
-    """Build a dataset from one drive. Returns the dataset path."""
+# ------------------------------------------------------------------ many drives, one dataset
+
+@dataclass
+class PreparedDrive:
+    """One drive after the expensive stages: what synthesis and the writer need."""
+
+    index: int
+    name: str
+    path: str
+    fingerprint: str
+    content_key: str                       # digest of poses and clouds: keys the cached parts
+    camera_K: np.ndarray
+    image_size: tuple[int, int]            # (height, width)
+    T_wc: np.ndarray
+    timestamps: np.ndarray
+    clouds: list[np.ndarray]
+    depth: np.ndarray | None               # kept only for fill-in "visible"
+    quality: dict
+    bases: np.ndarray                      # base frames with a look-ahead target
+    targets_w: np.ndarray                  # (F, 3) target positions
+    frames_dropped: dict
+
+
+@dataclass
+class Failure:
+    """A drive that could not be built, and why (one line)."""
+
+    name: str
+    path: str
+    message: str
+
+
+def is_drive(path: Path) -> bool:
+    """A video file, or a folder holding frames (directly or in frames/)."""
+    from cloudaug.io.frames import VIDEO_EXTS
+    if path.is_file():
+        return path.suffix.lower() in VIDEO_EXTS
+    return path.is_dir() and bool(list_frame_files(frames_folder(path)))
+
+
+def expand_inputs(inputs: list[str | Path]) -> list[Path]:
+    """Drives named by the inputs: each a drive itself, or a folder of drives."""
+    from cloudaug.io.frames import natural_key
+    out: list[Path] = []
+    for p in map(Path, inputs):
+        if not p.exists():
+            raise CloudaugError(f"{p}: input not found")
+        if p.is_dir() and not is_drive(p):
+            kids = sorted((c for c in p.iterdir() if is_drive(c) or (c.is_file() and c.suffix.lower()
+                                                                      in (".mp4", ".avi", ".mov", ".mkv"))),
+                          key=lambda c: natural_key(c.name))
+            out.extend(kids if kids else [p])          # an empty folder: let the reader say so
+        else:
+            out.append(p)
+    return out
+
+
+def sequence_names(paths: list[Path]) -> list[str]:
+    """Unique names: the file or folder name, with -2, -3... for repeats."""
+    names, seen = [], {}
+    for p in paths:
+        base = p.stem if p.is_file() else p.name
+        seen[base] = seen.get(base, 0) + 1
+        names.append(base if seen[base] == 1 else f"{base}-{seen[base]}")
+    return names
+
+
+def resolve_sources(cfg: Config, drive: Path) -> Config:
+    """A relative pose-file or depth-folder source names a path inside each drive when it
+    exists there (e.g. `--poses gt/poses.txt` for a folder of recorded drives)."""
+    root = drive if drive.is_dir() else drive.parent
+    poses, depth = cfg.poses.source, cfg.depth.source
+    if poses != "colmap" and not Path(poses).is_absolute() and (root / poses).exists():
+        poses = str(root / poses)
+    if depth != "selfsup" and not Path(depth).is_absolute() and (root / depth).exists():
+        depth = str(root / depth)
+    if (poses, depth) == (cfg.poses.source, cfg.depth.source):
+        return cfg
+    return dataclasses.replace(cfg, poses=dataclasses.replace(cfg.poses, source=poses),
+                               depth=dataclasses.replace(cfg.depth, source=depth))
+
+
+def prepare_drive(item: tuple[int, str, str, str, bool], cfg: Config) -> PreparedDrive | Failure:
+    """Decode, poses, depth and edge clouds of one drive (a task of its own)."""
+    index, name, path, work, progress = item
+    cfg = resolve_sources(cfg, Path(path))
+    try:
+        seq = load_sequence(Path(path), cfg.frames)
+        seq.name = name
+        fingerprint = input_fingerprint(Path(path))
+        work = Path(work)
+        work.mkdir(parents=True, exist_ok=True)
+        T_wc, points_world, q_poses = _poses_stage(seq, cfg, work, progress)
+        depth, q_depth = _depth_stage(seq, T_wc, points_world, cfg, work, progress)
+        clouds = edge_clouds(seq, depth, cfg, progress=False)
+    except CloudaugError as e:
+        return Failure(name, path, str(e))
+    targets = lookahead_targets(T_wc, cfg.labels.lookahead_m)
+    # what the synthesis parts are made of, so cached parts are reused only for the same
+    h = hashlib.sha256(np.ascontiguousarray(T_wc).tobytes())
+    for c in clouds:
+        h.update(c.tobytes())
+    return PreparedDrive(
+        index=index, name=name, path=path, fingerprint=fingerprint, content_key=h.hexdigest(),
+        camera_K=seq.camera.K,
+        image_size=(seq.camera.height, seq.camera.width), T_wc=T_wc, timestamps=seq.timestamps,
+        clouds=clouds, depth=depth if cfg.trajectories.fill_in == "visible" else None,
+        quality={"poses": q_poses, "depth": q_depth}, bases=np.flatnonzero(targets.valid),
+        targets_w=targets.position_w, frames_dropped={"no_lookahead_target": int((~targets.valid).sum())})
+
+
+def synthesis_offsets(cfg: Config) -> list[float]:
+    tc = cfg.trajectories
+    return ([0.0] if tc.include_reference else []) + [s for s in tc.offset_list()
+                                                     if not (tc.include_reference and s == 0.0)]
+
+
+def synthesize_batch(item: tuple[int, int, int, str], shared: tuple) -> str:
+    """Synthesize base frames bases[lo:hi] of one drive into its own part file (a task)."""
+    q, lo, hi, part_path = item
+    drives, cfg = shared
+    d = drives[q]
+    part = Path(part_path)
+    if part.exists():                                      # resumed: made by an earlier run
+        return part_path
+    from cloudaug.geometry import Camera
+    cam = Camera(d.camera_K, d.image_size[1], d.image_size[0])
+    offsets = synthesis_offsets(cfg)
+    motions = lateral_motions(offsets)
+    drive = Drive(d.clouds, d.T_wc, cam, d.depth)
+    bases = d.bases[lo:hi]
+    k = len(offsets)
+    points = np.empty((len(bases) * k, cfg.clouds.num_points, 3), np.float32)
+    n_valid = np.empty(len(bases) * k, np.int32)
+    dx = np.empty(len(bases) * k, np.float32)
+    for j, b in enumerate(bases):
+        out = synthesize_frame(drive, int(b), motions, cfg.clouds, cfg.trajectories, seed=cfg.seed)
+        points[j * k:(j + 1) * k] = np.stack([p for p, _ in out])
+        n_valid[j * k:(j + 1) * k] = [n for _, n in out]
+        dx[j * k:(j + 1) * k] = delta_x_for_offsets(d.T_wc[b], motions, d.targets_w[b])
+    tmp = part.with_name(part.name + f".tmp-{os.getpid()}.npz")
+    np.savez(tmp, points=points, n_valid=n_valid, dx=dx, frame=np.repeat(bases.astype(np.int32), k))
+    os.replace(tmp, part)                                  # a part appears whole or not at all
+    return part_path
+
+
+def _synthesis_report(samples_n_valid: np.ndarray, offset: np.ndarray, offsets: list[float], n_points: int,
+                      base_frames: int, dropped: dict, cfg: Config) -> dict:
+    per_offset = {}
+    for s in offsets:
+        nv = samples_n_valid[offset == np.float32(s)]
+        if len(nv):
+            per_offset[f"{s:+.3f}"] = {"mean": float(nv.mean()), "min": int(nv.min()),
+                                       "p05": float(np.percentile(nv, 5)), "empty": int((nv == 0).sum())}
+    return {"samples": int(len(samples_n_valid)), "base_frames": int(base_frames),
+            "offsets": [float(s) for s in offsets], "frames_dropped": dropped,
+            "fill_in": cfg.trajectories.fill_in, "alpha": cfg.labels.resolved_alpha(),
+            "n_valid_per_offset": per_offset, "under_filled_samples": int((samples_n_valid < n_points).sum())}
+
+
+def _quality(drives: list[PreparedDrive], reports: list[dict]) -> dict:
+    """One drive: its stage reports. Several: each drive's under per_sequence, plus totals."""
+    if len(drives) == 1:
+        return {**drives[0].quality, "synthesis": reports[0]}
+    per = {d.name: {**d.quality, "synthesis": r} for d, r in zip(drives, reports)}
+    regs = [d.quality["poses"].get("registered_ratio") for d in drives]
+    return {
+        "poses": {"min_registered_ratio": min((r for r in regs if r is not None), default=None)},
+        "synthesis": {"samples": sum(r["samples"] for r in reports),
+                      "base_frames": sum(r["base_frames"] for r in reports)},
+        "per_sequence": per,
+    }
+
+
+def generate(inputs, out: str | Path, cfg: Config, work: str | Path | None = None,
+             overwrite: bool = False, progress: bool = True, executor: str = "local",
+             ray_address: str | None = None, workers: int | None = None, skip_failed: bool = False,
+             batch_frames: int = 32) -> Path:
+    """Build one dataset from one or more drives (a drive, several, or a folder of drives).
+
+    The stages that cost minutes run as one task per drive, synthesis as batches of
+    `batch_frames` base frames, each batch writing its own part file in the work folder;
+    one merge step then writes the dataset atomically. `executor` local and ray give
+    identical datasets.
+    """
+    from cloudaug.executor import make_executor
     from cloudaug.shards import DatasetContent, write_dataset
 
-    input_path, out = Path(input_path), Path(out)
+    out = Path(out)
     if (out.exists() or out.is_symlink()) and not overwrite:
         raise CloudaugError(f"{out}: already exists (pass --overwrite to replace it)")
     if not out.parent.exists():
         raise CloudaugError(f"{out.parent}: output folder does not exist")
+    paths = expand_inputs([inputs] if isinstance(inputs, (str, Path)) else list(inputs))
+    if not paths:
+        raise CloudaugError("no input drives given")
+    names = sequence_names(paths)
     work = Path(work) if work else out.with_name(out.name + ".work")
     work.mkdir(parents=True, exist_ok=True)
+    single = len(paths) == 1
     t0 = time.perf_counter()
-    timings = {}
-
-    seq = load_sequence(input_path, cfg.frames)
-    fingerprint = input_fingerprint(input_path)
-    timings["frames_s"] = time.perf_counter() - t0
-
-    t = time.perf_counter()
-    T_wc, points_world, q_poses = _poses_stage(seq, cfg, work, progress)
-    timings["poses_s"] = time.perf_counter() - t
-
-    t = time.perf_counter()
-    depth, q_depth = _depth_stage(seq, T_wc, points_world, cfg, work, progress)
-    timings["depth_s"] = time.perf_counter() - t
-
-    t = time.perf_counter()
-    clouds = edge_clouds(seq, depth, cfg, progress)
-    samples = synthesize_drive(clouds, T_wc, seq, cfg, depth, progress)
-    timings["synthesis_s"] = time.perf_counter() - t
-    if len(samples.points) == 0:
-        raise CloudaugError(f"{input_path}: no samples: the drive ({samples.report['frames_dropped']}) is "
-                            f"shorter than the look-ahead distance {cfg.labels.lookahead_m} m")
-
-    cam = seq.camera
-    content = DatasetContent(
-        arrays={
-            "samples/points": samples.points, "samples/n_valid": samples.n_valid,
-            "samples/dx": samples.dx, "samples/steer": samples.steer, "samples/offset": samples.offset,
-            "samples/frame": samples.frame, "samples/sequence": np.zeros(len(samples.points), np.int32),
-            "frames/T_wc": T_wc, "frames/timestamp": seq.timestamps,
-            "sequences/K": cam.K[None], "sequences/image_size": np.array([[cam.height, cam.width]], np.int32),
-            "sequences/name": np.array([seq.name]),
-        },
-        attrs={
-            "config": cfg.to_dict(), "config_hash": cfg.hash(), "input_fingerprint": fingerprint,
-            "inputs": [{"name": seq.name, "path": str(input_path), "fingerprint": fingerprint,
-                        "frames": len(seq)}],
-            "quality": {"poses": q_poses, "depth": q_depth, "synthesis": samples.report},
-            "label": {
-                "dx": "x coordinate (m) in the sample's camera C of the reference-trajectory camera "
-                      f"{cfg.labels.lookahead_m} m of path ahead of the base frame; > 0 = right",
-                "steer": f"atan(alpha * dx), alpha = {samples.report['alpha']:.6g}",
-                "lookahead_m": cfg.labels.lookahead_m, "alpha": samples.report["alpha"],
-            },
-        },
-    )
-    t = time.perf_counter()
+    # per-stage progress bars only for one drive: several would interleave
+    items = [(q, names[q], str(p), str(work if single else work / f"{q:03d}-{names[q]}"), progress and single)
+             for q, p in enumerate(paths)]
+    ex = make_executor(executor, ray_address, workers, progress)
+    try:
+        prepared = ex.map(prepare_drive, items, cfg, desc="drives")
+        failed = [r for r in prepared if isinstance(r, Failure)]
+        drives = [r for r in prepared if not isinstance(r, Failure)]
+        if failed and not skip_failed:
+            f = failed[0]
+            more = f" (and {len(failed) - 1} more)" if len(failed) > 1 else ""
+            raise CloudaugError(f"{f.message}{more}" if single else
+                                f"drive {f.name!r} failed: {f.message}{more}; pass --skip-failed to build from the rest")
+        if not drives:
+            raise CloudaugError("every drive failed: " + "; ".join(f"{f.name}: {f.message}" for f in failed))
+        parts_dir = work / "parts"
+        parts_dir.mkdir(exist_ok=True)
+        key = cfg.hash()[:12]
+        batches = []
+        for q, d in enumerate(drives):
+            for lo in range(0, len(d.bases), batch_frames):
+                hi = min(lo + batch_frames, len(d.bases))
+                batches.append((q, lo, hi, str(parts_dir / f"{d.content_key[:16]}-{key}-{lo:06d}-{hi:06d}.npz")))
+        part_files = ex.map(synthesize_batch, batches, (drives, cfg), desc="trajectories")
+    finally:
+        ex.close()
+    content = merge_parts(drives, part_files, batches, cfg, failed)
+    if content.num_samples == 0:
+        raise CloudaugError(f"{paths[0] if single else 'inputs'}: no samples: every drive is shorter than the "
+                            f"look-ahead distance {cfg.labels.lookahead_m} m")
     path = write_dataset(out, content, format=cfg.output.format, samples_per_shard=cfg.output.samples_per_shard,
                          compression=cfg.output.compression, overwrite=overwrite)
-    timings["write_s"] = time.perf_counter() - t
-    timings["total_s"] = time.perf_counter() - t0
-    (work / "last_run.json").write_text(json.dumps({"timings": {k: round(v, 3) for k, v in timings.items()},
-                                                     "dataset": str(path)}, indent=2))
+    (work / "last_run.json").write_text(json.dumps({"total_s": round(time.perf_counter() - t0, 3),
+                                                     "executor": executor, "dataset": str(path)}, indent=2))
     return path
+
+
+def merge_parts(drives: list[PreparedDrive], part_files: list[str], batches: list[tuple], cfg: Config,
+                failed: list[Failure] = ()):
+    """Concatenate the part files (in drive, then frame order) into one DatasetContent."""
+    from cloudaug.shards import DatasetContent, make_sequence_splits
+
+    offsets = synthesis_offsets(cfg)
+    frame_start = np.cumsum([0] + [len(d.T_wc) for d in drives])
+    cols = {"points": [], "n_valid": [], "dx": [], "frame": [], "sequence": []}
+    per_drive: list[dict] = [{"n_valid": [], "n": 0} for _ in drives]
+    for (q, lo, hi, _), f in zip(batches, part_files):
+        with np.load(f, allow_pickle=False) as z:
+            for k in ("points", "n_valid", "dx"):
+                cols[k].append(z[k])
+            cols["frame"].append(z["frame"] + frame_start[q])
+            cols["sequence"].append(np.full(len(z["dx"]), q, np.int32))
+            per_drive[q]["n_valid"].append(z["n_valid"])
+    S = sum(len(a) for a in cols["dx"])
+    cat = {k: (np.concatenate(v) if v else None) for k, v in cols.items()}
+    if S == 0:
+        cat = {"points": np.zeros((0, cfg.clouds.num_points, 3), np.float32), "n_valid": np.zeros(0, np.int32),
+               "dx": np.zeros(0, np.float32), "frame": np.zeros(0, np.int32), "sequence": np.zeros(0, np.int32)}
+    offset = np.tile(np.asarray(offsets, np.float32), S // max(len(offsets), 1))
+    steer = steering_from_dx(cat["dx"], cfg.labels.resolved_alpha()).astype(np.float32)
+    reports = []
+    for d, pd in zip(drives, per_drive):
+        nv = np.concatenate(pd["n_valid"]) if pd["n_valid"] else np.zeros(0, np.int32)
+        reports.append(_synthesis_report(nv, np.tile(np.asarray(offsets, np.float32), len(d.bases)), offsets,
+                                         cfg.clouds.num_points, len(d.bases), d.frames_dropped, cfg))
+    arrays = {
+        "samples/points": cat["points"], "samples/n_valid": cat["n_valid"], "samples/dx": cat["dx"],
+        "samples/steer": steer, "samples/offset": offset, "samples/frame": cat["frame"],
+        "samples/sequence": cat["sequence"],
+        "frames/T_wc": np.concatenate([d.T_wc for d in drives]),
+        "frames/timestamp": np.concatenate([d.timestamps for d in drives]),
+        "sequences/K": np.stack([d.camera_K for d in drives]),
+        "sequences/image_size": np.array([d.image_size for d in drives], np.int32),
+        "sequences/name": np.array([d.name for d in drives]),
+    }
+    if cfg.output.split_by == "sequence":
+        arrays.update({f"splits/{k}": v for k, v in make_sequence_splits(
+            cat["sequence"], cfg.output.val_fraction, cfg.output.test_fraction).items()})
+    fingerprint = drives[0].fingerprint if len(drives) == 1 else hashlib.sha256(
+        "".join(d.fingerprint for d in drives).encode()).hexdigest()
+    attrs = {
+        "config": cfg.to_dict(), "config_hash": cfg.hash(), "input_fingerprint": fingerprint,
+        "inputs": [{"name": d.name, "path": d.path, "fingerprint": d.fingerprint,
+                    "frame_range": [int(frame_start[q]), int(frame_start[q + 1])], "frames": len(d.T_wc),
+                    "quality": {**d.quality, "synthesis": r}}
+                   for q, (d, r) in enumerate(zip(drives, reports))],
+        "quality": _quality(drives, reports),
+        "label": {
+            "dx": "x coordinate (m) in the sample's camera C of the reference-trajectory camera "
+                  f"{cfg.labels.lookahead_m} m of path ahead of the base frame; > 0 = right",
+            "steer": f"atan(alpha * dx), alpha = {cfg.labels.resolved_alpha():.6g}",
+            "lookahead_m": cfg.labels.lookahead_m, "alpha": cfg.labels.resolved_alpha(),
+        },
+    }
+    if failed:
+        attrs["skipped"] = [{"name": f.name, "path": f.path, "error": f.message} for f in failed]
+    return DatasetContent(arrays=arrays, attrs=attrs)

@@ -9,7 +9,7 @@ from cloudaug.config import load_config
 
 
 @click.command("generate")
-@click.argument("input_path", metavar="INPUT", type=click.Path(path_type=Path))
+@click.argument("inputs", metavar="INPUT...", nargs=-1, required=True, type=click.Path(path_type=Path))
 @click.option("--out", required=True, type=click.Path(path_type=Path), help="Dataset path (.zarr folder or .h5 file).")
 @click.option("--format", "fmt", type=click.Choice(["zarr", "hdf5"]), default=None,
               help="Storage format (default: from --out's suffix, else zarr).")
@@ -28,17 +28,25 @@ from cloudaug.config import load_config
 @click.option("--seed", type=int, default=None)
 @click.option("--set", "overrides", multiple=True, metavar="KEY=VALUE",
               help="Any config field, e.g. --set labels.lookahead_m=6 (repeatable).")
+@click.option("--split-by", type=click.Choice(["frames", "sequence"]), default=None,
+              help="Splits by contiguous frame ranges in each drive (default) or by whole drives.")
+@click.option("--executor", type=click.Choice(["local", "ray"]), default="local", show_default=True,
+              help="Run in this process, or as Ray tasks (pip install 'cloudaug[ray]').")
+@click.option("--ray-address", default=None, help="Connect to this Ray cluster (default: start Ray locally).")
+@click.option("--workers", type=int, default=None, help="CPUs for a local Ray (default: all).")
+@click.option("--skip-failed", is_flag=True, help="Build from the drives that work; record the others.")
 @click.option("--quiet", is_flag=True, help="No progress bars.")
-def generate(input_path, out, fmt, config_file, work, overwrite, poses, depth, fov, size, max_frames,
-             fill_in, num_points, seed, overrides, quiet):
-    """Build a dataset from a video file or a folder of frames (see docs/user_guide.md)."""
+def generate(inputs, out, fmt, config_file, work, overwrite, poses, depth, fov, size, max_frames,
+             fill_in, num_points, seed, overrides, split_by, executor, ray_address, workers, skip_failed, quiet):
+    """Build a dataset from drives: video files, folders of frames, or folders of drives
+    (see docs/user_guide.md)."""
     from cloudaug.pipeline import generate as run
 
     if fmt is None and out.suffix.lower() in (".h5", ".hdf5"):
         fmt = "hdf5"
     named = {"output.format": fmt, "poses.source": poses, "depth.source": depth, "frames.fov_deg": fov,
              "frames.max_frames": max_frames, "trajectories.fill_in": fill_in,
-             "clouds.num_points": num_points, "seed": seed}
+             "clouds.num_points": num_points, "seed": seed, "output.split_by": split_by}
     if size is not None:
         try:
             w, h = (int(v) for v in size.lower().split("x"))
@@ -46,5 +54,6 @@ def generate(input_path, out, fmt, config_file, work, overwrite, poses, depth, f
             raise click.BadParameter(f"expected WxH like 640x192, got {size!r}", param_hint="--size") from None
         named.update({"frames.width": w, "frames.height": h})
     cfg = load_config(config_file, list(overrides), values=named)
-    path = run(input_path, out, cfg, work=work, overwrite=overwrite, progress=not quiet)
+    path = run(list(inputs), out, cfg, work=work, overwrite=overwrite, progress=not quiet, executor=executor,
+               ray_address=ray_address, workers=workers, skip_failed=skip_failed)
     click.echo(f"wrote {path}")

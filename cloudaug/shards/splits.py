@@ -63,6 +63,18 @@ def make_splits(frame: np.ndarray, sequence: np.ndarray, val_fraction: float = 0
     return {name: np.flatnonzero(which == k).astype(np.int64) for k, name in enumerate(SPLIT_NAMES)}
 
 
+def make_sequence_splits(sequence: np.ndarray, val_fraction: float = 0.1,
+                         test_fraction: float = 0.1) -> dict[str, np.ndarray]:
+    """Whole sequences per split (`--split-by sequence`): the last sequences go to test,
+    the ones before them to val, the rest to train; fractions count sequences."""
+    sequence = np.asarray(sequence)
+    qs = np.unique(sequence)
+    n_val, n_test = _counts(len(qs), val_fraction, test_fraction)
+    n_train = len(qs) - n_val - n_test
+    groups = {"train": qs[:n_train], "val": qs[n_train:n_train + n_val], "test": qs[n_train + n_val:]}
+    return {name: np.flatnonzero(np.isin(sequence, groups[name])).astype(np.int64) for name in SPLIT_NAMES}
+
+
 def split_frame_ranges(frame: np.ndarray, sequence: np.ndarray,
                        splits: dict[str, np.ndarray]) -> dict[str, list[list[int]]]:
     """Per split: [[sequence, first_frame, last_frame], ...] (inclusive) it covers."""

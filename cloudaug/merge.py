@@ -1,0 +1,95 @@
+"""`cloudaug merge`: combine datasets built separately into one.
+
+Guarantee: datasets built with the same config (same config hash) merge into exactly the
+arrays that one `generate` over all their drives, in the same order, would write — the
+synthesis of a drive does not depend on the other drives, frames and sequences are
+renumbered in order, and the splits are recomputed by the same rule. Datasets of another
+schema version or another config are refused, naming the first difference.
+"""
+from __future__ import annotations
+
+import hashlib
+from pathlib import Path
+
+import numpy as np
+
+from cloudaug import CloudaugError
+from cloudaug.config import config_from_dict
+from cloudaug.data import open_dataset
+from cloudaug.shards import DatasetContent, make_sequence_splits, write_dataset
+
+SAMPLE_KEYS = ("samples/points", "samples/n_valid", "samples/dx", "samples/steer", "samples/offset")
+
+
+def _first_difference(a: dict, b: dict, prefix: str = "") -> str | None:
+    for k in sorted(set(a) | set(b)):
+        va, vb = a.get(k), b.get(k)
+        if isinstance(va, dict) and isinstance(vb, dict):
+            d = _first_difference(va, vb, f"{prefix}{k}.")
+            if d:
+                return d
+        elif va != vb:
+            return f"{prefix}{k}: {va!r} vs {vb!r}"
+    return None
+
+
+def merge_datasets(paths: list[str | Path], out: str | Path, overwrite: bool = False,
+                   fmt: str | None = None) -> Path:
+    if len(paths) < 2:
+        raise CloudaugError("merge needs at least two datasets")
+    readers = [open_dataset(p) for p in paths]
+    ref = readers[0]
+    for r in readers[1:]:
+        if r.attrs.get("schema_version") != ref.attrs.get("schema_version"):
+            raise CloudaugError(f"{r.path}: schema version {r.attrs.get('schema_version')} differs from "
+                                f"{ref.path}'s {ref.attrs.get('schema_version')}; cannot merge")
+        if r.attrs.get("config_hash") != ref.attrs.get("config_hash"):
+            diff = _first_difference(ref.attrs.get("config") or {}, r.attrs.get("config") or {}) or "config hash"
+            raise CloudaugError(f"{r.path}: built with another config than {ref.path} ({diff}); cannot merge")
+    cfg = config_from_dict(ref.attrs["config"])
+    cols: dict[str, list] = {k: [] for k in SAMPLE_KEYS + ("samples/frame", "samples/sequence")}
+    frames_T, frames_t, Ks, sizes, names, inputs, per_seq, skipped = [], [], [], [], [], [], {}, []
+    f0 = q0 = 0
+    for r in readers:
+        for k in SAMPLE_KEYS:
+            cols[k].append(r[k])
+        cols["samples/frame"].append(r["samples/frame"] + f0)
+        cols["samples/sequence"].append(r["samples/sequence"] + q0)
+        frames_T.append(r["frames/T_wc"])
+        frames_t.append(r["frames/timestamp"])
+        Ks.append(r["sequences/K"])
+        sizes.append(r["sequences/image_size"])
+        names.extend(r.sequence_names or [f"{Path(r.path).stem}-{i}" for i in range(len(r["sequences/K"]))])
+        for inp in r.attrs.get("inputs") or []:
+            inp = dict(inp)
+            if "frame_range" in inp:
+                inp["frame_range"] = [inp["frame_range"][0] + f0, inp["frame_range"][1] + f0]
+            inputs.append(inp)
+            per_seq[inp.get("name", str(len(per_seq)))] = inp.get("quality")
+        skipped.extend(r.attrs.get("skipped") or [])
+        f0 += len(r["frames/T_wc"])
+        q0 += len(r["sequences/K"])
+        r.close()
+    if len(set(names)) != len(names):
+        dup = next(n for n in names if names.count(n) > 1)
+        raise CloudaugError(f"sequence name {dup!r} appears in more than one dataset; cannot merge")
+    arrays = {k: np.concatenate(v) for k, v in cols.items()}
+    arrays.update({"frames/T_wc": np.concatenate(frames_T), "frames/timestamp": np.concatenate(frames_t),
+                   "sequences/K": np.concatenate(Ks), "sequences/image_size": np.concatenate(sizes),
+                   "sequences/name": np.array(names)})
+    if cfg.output.split_by == "sequence":
+        arrays.update({f"splits/{k}": v for k, v in make_sequence_splits(
+            arrays["samples/sequence"], cfg.output.val_fraction, cfg.output.test_fraction).items()})
+    attrs = {k: ref.attrs[k] for k in ("config", "config_hash", "label") if k in ref.attrs}
+    attrs["input_fingerprint"] = hashlib.sha256("".join(i.get("fingerprint", "") for i in inputs).encode()).hexdigest()
+    attrs["inputs"] = inputs
+    attrs["quality"] = {"per_sequence": per_seq,
+                        "synthesis": {"samples": int(len(arrays["samples/dx"]))}}
+    attrs["merged_from"] = [str(p) for p in paths]
+    if skipped:
+        attrs["skipped"] = skipped
+    out = Path(out)
+    fmt = fmt or ("hdf5" if out.suffix.lower() in (".h5", ".hdf5") else cfg.output.format)
+    return write_dataset(out, DatasetContent(arrays, attrs), format=fmt,
+                         samples_per_shard=cfg.output.samples_per_shard, compression=cfg.output.compression,
+                         overwrite=overwrite)
