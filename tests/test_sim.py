@@ -107,6 +107,7 @@ def test_supersampling_keeps_depth_and_smooths_rgb(town01, ren01):
     rgb1, d1 = ren01.render(T)
     rgb2, d2 = Renderer(town01, supersample=2).render(T)
     assert np.array_equal(d1, d2)
+    assert np.array_equal(ren01.depth(T), d1)
     assert np.abs(rgb1.astype(int) - rgb2.astype(int)).mean() < 20
 
 
@@ -323,3 +324,17 @@ def test_cli_errors_exit_2(tmp_path):
     assert r.exit_code == 0, r.output
     js = json.loads(r.output)
     assert js["ratio_on_lane"] == 1.0 and len(js["episodes"]) == 2
+
+
+@pytest.mark.slow
+def test_augment_fidelity_benchmark_quick(tmp_path):
+    import subprocess
+    import sys
+    from pathlib import Path
+    root = Path(__file__).resolve().parents[1]
+    out = tmp_path / "fid.md"
+    subprocess.run([sys.executable, str(root / "benchmarks" / "augment_fidelity.py"), "--quick",
+                    "--frames", "120", "--out", str(out)], check=True, cwd=root)
+    js = json.loads(out.with_suffix(".json").read_text())
+    assert js["summary"]["none@2.0"]["coverage"] < js["summary"]["all@2.0"]["coverage"]
+    assert js["summary"]["missing@0.5"]["precision_dense"] > 0.95

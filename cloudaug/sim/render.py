@@ -123,6 +123,12 @@ class Renderer:
         col[hit] = albedo * (lam * a)[:, None] + sky * (1.0 - a)[:, None]
         return col
 
+    def depth(self, T_wc: np.ndarray) -> np.ndarray:
+        """Only the z-depth map (float32 (H, W), 0 = no hit): one cast, no shading."""
+        T_wc = np.asarray(T_wc, dtype=np.float64)
+        t, _, _ = self._cast(T_wc, self._centre)
+        return np.where(np.isfinite(t), t, 0.0).astype(np.float32).reshape(self.camera.height, self.camera.width)
+
     def render(self, T_wc: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         T_wc = np.asarray(T_wc, dtype=np.float64)
         H, W = self.camera.height, self.camera.width
