@@ -98,9 +98,16 @@ def main() -> None:
     ap.add_argument("--bases", type=int, default=6, help="base frames per kind (straight, bend)")
     ap.add_argument("--out", default=str(ROOT / "docs" / "results" / "augment_fidelity.md"))
     ap.add_argument("--quick", action="store_true", help="2 bases per kind (smoke test)")
+    ap.add_argument("--from-json", action="store_true",
+                    help="rewrite the report from its saved .json rows (no simulation, picture kept)")
     args = ap.parse_args()
     if args.quick:
         args.bases = 2
+    if args.from_json:
+        js = json.loads(Path(args.out).with_suffix(".json").read_text())
+        write_report(js["rows"], args, build_town(args.town), None, None, js.get("seconds", 0.0),
+                     js["edge_ceiling"], keep_picture=True)
+        return
     t0 = time.time()
     town = build_town(args.town)
     cam = DEFAULT_CAMERA
@@ -146,7 +153,7 @@ def _agg(rows, **sel):
     return {k: float(np.nanmean([x[k] for x in r])) for k in keys} | {"n": len(r)}
 
 
-def write_report(rows, args, town, drive, example, seconds, ceiling):
+def write_report(rows, args, town, drive, example, seconds, ceiling, keep_picture=False):
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     summary = {}
@@ -189,14 +196,27 @@ def write_report(rows, args, town, drive, example, seconds, ceiling):
     lines.append("Goal (one mode with coverage ≥ 0.95 and precision ≥ 0.95 at ±2 m): "
                  + (f"reached by {', '.join(goal)}" if goal else "not reached at C's resolution")
                  + (f"; with precision_dense by {', '.join(goal_d)}." if goal_d else "; not with precision_dense either."))
+    a2, m2, v2, n2 = (summary[f"{m}@2.0"] for m in ("all", "missing", "visible", "none"))
+    lines += ["", "Reading: at C's own resolution, precision penalises correct but dense points: prior "
+              "frames sample the far road more densely than C's pixel rows (~0.8 m apart at 20 m), so "
+              f"`all` drops to {a2['precision']:.3f} there but reaches {a2['precision_dense']:.3f} against "
+              f"the dense render. `none` loses the strip C sees beyond B's image (coverage "
+              f"{n2['coverage']:.3f}); `missing` recovers most of it ({m2['coverage']:.3f}) and `visible` "
+              f"keeps that coverage ({v2['coverage']:.3f}) with the highest precision "
+              f"({v2['precision']:.3f} / {v2['precision_dense']:.3f}); bends are harder than straights "
+              "for every fill-in mode (the priors are rotated away from C's view)."]
+    if keep_picture and out.with_suffix(".json").exists():
+        example = tuple(json.loads(out.with_suffix(".json").read_text()).get("example") or ()) or None
     if example is not None:
         png = out.with_suffix(".png")
-        draw_example(town, drive, example, png)
+        if not keep_picture:
+            draw_example(town, drive, example, png)
         lines += ["", f"![true vs synthesized]({png.name})", "",
                   f"Base frame {example[0]} (in a bend), C at +{example[1]:g} m: bird's-eye view (camera x right, "
                   "z forward) of C's true edge cloud (rendered by the simulator from C) and the synthesized clouds."]
     out.write_text("\n".join(lines) + "\n")
-    out.with_suffix(".json").write_text(json.dumps({"summary": summary, "edge_ceiling": ceiling, "rows": rows},
+    out.with_suffix(".json").write_text(json.dumps({"summary": summary, "edge_ceiling": ceiling, "seconds": seconds,
+                                                    "example": list(example) if example else None, "rows": rows},
                                                    indent=1) + "\n")
     print("\n".join(lines))
 
