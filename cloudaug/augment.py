@@ -8,9 +8,8 @@ builds the cloud that the synthetic camera C = T_B · T_BC would see:
    - ``missing`` (paper): only prior points whose projection falls outside B's image,
    - ``all``: every prior point,
    - ``none``: no prior points (shift only),
-   - ``visible`` (beyond the paper): prior points B could not see (outside its image, or
-     hidden behind B's depth map), then drop every point that B's dense surface
-     re-projected into C would occlude;
+   - ``visible`` (beyond the paper): every prior point, then drop every point that B's
+     dense surface, re-projected into C, would hide from C (a z-buffer);
 3. move into C with T_CB = T_BC⁻¹, keep points inside C's image within max_depth;
 4. resample to exactly N points.
 
@@ -76,20 +75,10 @@ class Drive:
 def _prior_points(drive: Drive, b: int, a: int, mode: str, cam: Camera) -> np.ndarray:
     """Points of prior frame a, in B's frame, that the fill-in mode adds."""
     Q = transform_points(relative_pose(drive.T_wc[b], drive.T_wc[a]), drive.clouds[a])
-    if mode == "all":
+    if mode in ("all", "visible"):   # visible: C's z-buffer removes what C cannot see
         return Q
     inside = view_mask(Q[:, 0], Q[:, 1], Q[:, 2], cam, margin=1e-3)  # border points count as inside
-    if mode == "missing":
-        return Q[~inside]
-    # visible: also points inside B's image that lie behind B's depth there (hidden from B)
-    hidden = np.zeros(len(Q), bool)
-    if drive.depth is not None and inside.any():
-        uv, z = project(Q[inside], cam.K)
-        ui = np.rint(uv[:, 0]).astype(np.int64).clip(0, cam.width - 1)
-        vi = np.rint(uv[:, 1]).astype(np.int64).clip(0, cam.height - 1)
-        zb = drive.depth[b][vi, ui]
-        hidden[inside] = (zb > 0) & (z > zb * (1 + VIS_REL_TOL) + VIS_ABS_TOL)
-    return Q[~inside | hidden]
+    return Q[~inside]
 
 
 # Tolerances of the visibility reasoning: a point counts as occluded only when it lies
@@ -140,7 +129,9 @@ def synthesize_frame(drive: Drive, b: int, T_bc: np.ndarray, clouds_cfg: CloudsC
     ends = np.cumsum([len(p) for p in parts])
     dists = np.asarray(dists)
     dense_b = None
-    if mode == "visible" and drive.depth is not None:
+    if mode == "visible":
+        if drive.depth is None:
+            raise ValueError("fill-in 'visible' needs the drive's dense depth maps (Drive.depth)")
         dense_b = backproject(drive.depth[b], cam, drive.depth[b] <= clouds_cfg.max_depth * 1.5)
     out = []
     for k, T in enumerate(T_bc):

@@ -56,6 +56,8 @@ def _depth_stage(seq: Sequence, T_wc: np.ndarray, points_world, cfg: Config, wor
     from cloudaug.depth import depth_metrics, estimate_depth
     res = estimate_depth(seq, T_wc, cfg.depth, work / "depth", points_world=points_world, progress=progress)
     quality = dict(res.quality)
+    if res.model_path is not None:
+        quality["model_path"] = str(res.model_path)   # the network closed-loop inference uses
     gt_dir = Path(seq.source if seq.source.is_dir() else seq.source.parent) / "gt" / "depth"
     if gt_dir.is_dir() and str(cfg.depth.source) != str(gt_dir):
         from cloudaug.io.depthfiles import read_depth_folder

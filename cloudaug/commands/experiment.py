@@ -1,0 +1,25 @@
+"""`cloudaug experiment --config FILE [--profile fast|paper]`."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import click
+
+
+@click.command("experiment")
+@click.option("--config", "config_file", type=click.Path(path_type=Path), default=None,
+              help="Experiment YAML (sections: dataset, experiment), e.g. datasets/paper.yaml.")
+@click.option("--profile", type=click.Choice(["fast", "paper"]), default="fast", show_default=True)
+@click.option("--cache", type=click.Path(path_type=Path), default=Path("experiment_cache"), show_default=True,
+              help="Where every stage keeps its product; a re-run only redoes what changed.")
+@click.option("--results", type=click.Path(path_type=Path), default=Path("docs/results"), show_default=True)
+@click.option("--only", multiple=True, help="Run only these configurations (repeatable), e.g. --only ours.")
+@click.option("--quiet", is_flag=True)
+def experiment_cmd(config_file, profile, cache, results, only, quiet):
+    """Run the paper's comparison table end to end in the built-in simulator."""
+    from cloudaug.experiment import run_experiment
+
+    res = run_experiment(config_file, profile, cache, results, progress=not quiet, configs=list(only) or None)
+    for c, towns in res["configs"].items():
+        click.echo(f"{c:32s} " + "  ".join(f"{t}: {v['selfsup']:.3f}/{v['gt_depth']:.3f}" for t, v in towns.items()))
+    click.echo(f"wrote {results / 'experiment.md'} and {results / 'experiment.json'}")

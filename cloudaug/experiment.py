@@ -1,0 +1,279 @@
+"""`cloudaug experiment`: the paper's comparison table, end to end, in the built-in simulator.
+
+    record drives -> generate one dataset per configuration and depth source -> train a
+    PointNet on each -> train the RGB baselines -> closed-loop ratio on lane on the unseen
+    starts of town01 and town02 -> perturbation study -> docs/results/experiment.{md,json}
+
+Every stage caches its product in the cache folder under a key of its inputs, so a re-run
+only redoes what changed. The `fast` profile fits a 2-core CPU in about an hour by
+using fewer frames, points, epochs and episodes; `paper` uses the paper's settings.
+"""
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import platform
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import yaml
+
+from cloudaug import CloudaugError, __version__
+from cloudaug.config import ConfigError, load_config
+
+# name -> the config overrides that make the ablation (paper, Table I)
+CONFIGS: dict[str, dict] = {
+    "ours": {},
+    "single_trajectory": {"trajectories.offsets": []},            # reference trajectory only
+    "shift_only": {"trajectories.fill_in": "none"},               # no alignment / fill-in
+    "no_edge_filter": {"clouds.edge_filter": False},              # full cloud
+    "no_max_depth": {"clouds.max_depth": 1000.0},                 # no 20 m cut
+    "all_prior_points": {"trajectories.fill_in": "all"},
+}
+RGB_CONFIGS = ("supervised_rgb", "supervised_rgb_noise_injection")
+DEPTH_MODES = ("selfsup", "gt_depth")
+TOWNS = ("town01", "town02")
+
+
+@dataclass
+class ExperimentProfile:
+    name: str
+    record_frames: int            # frames of the training drive (dt = 0.1 s)
+    noise_injection: float        # steering noise of the noise-injection drive (fraction of max)
+    poses: str                    # "gt" (recorded poses) or "colmap" (visual odometry)
+    depth_profile: str            # self-supervised depth network profile
+    model_profile: str            # PointNet profile
+    rgb_profile: str
+    epochs: int | None            # None: the model profile's
+    num_points: int               # points per stored sample
+    episodes: int | None          # per town; None: every evaluation start
+    eval_frames: int
+    perturbation: tuple[float, ...]
+    perturbation_towns: tuple[str, ...]
+    configs: tuple[str, ...] = tuple(CONFIGS)
+    seed: int = 0
+    note: str = ""
+
+
+PROFILES = {
+    "fast": ExperimentProfile(
+        "fast", record_frames=600, noise_injection=0.2, poses="gt", depth_profile="default",
+        model_profile="fast", rgb_profile="fast", epochs=None, num_points=1024, episodes=4, eval_frames=135,
+        perturbation=(0.0, 0.05, 0.1, 0.2, 0.3), perturbation_towns=("town01",),
+        note="600-frame drive, recorded poses, 1024 points, narrow PointNet, 4 episodes per town, "
+             "perturbation on town01 only"),
+    "paper": ExperimentProfile(
+        "paper", record_frames=1500, noise_injection=0.2, poses="colmap", depth_profile="quality",
+        model_profile="paper", rgb_profile="paper", epochs=None, num_points=4096, episodes=None,
+        eval_frames=135, perturbation=(0.0, 0.05, 0.1, 0.2, 0.3), perturbation_towns=TOWNS,
+        note="the paper's settings: COLMAP poses, 4096 points, 1024-d PointNet, every unseen start"),
+}
+
+
+def _key(*parts) -> str:
+    return hashlib.sha256(json.dumps(parts, sort_keys=True, default=str).encode()).hexdigest()[:12]
+
+
+def load_experiment_file(path: str | Path | None) -> tuple[dict, dict]:
+    """(dataset config values, experiment overrides) from the YAML file's two sections."""
+    if path is None:
+        return {}, {}
+    path = Path(path)
+    try:
+        data = yaml.safe_load(path.read_text()) or {}
+    except FileNotFoundError:
+        raise CloudaugError(f"{path}: experiment config not found") from None
+    except yaml.YAMLError as e:
+        raise CloudaugError(f"{path}: not valid YAML ({e})") from None
+    unknown = set(data) - {"dataset", "experiment"}
+    if unknown:
+        raise CloudaugError(f"{path}: unknown section(s) {', '.join(sorted(unknown))} (dataset, experiment)")
+    return data.get("dataset") or {}, data.get("experiment") or {}
+
+
+def _flatten(d: dict, prefix: str = "") -> dict:
+    out = {}
+    for k, v in d.items():
+        if isinstance(v, dict):
+            out.update(_flatten(v, f"{prefix}{k}."))
+        else:
+            out[f"{prefix}{k}"] = v
+    return out
+
+
+@dataclass
+class Experiment:
+    profile: ExperimentProfile
+    dataset_values: dict
+    cache: Path
+    log: list = field(default_factory=list)
+    progress: bool = True
+
+    def say(self, msg: str) -> None:
+        stamp = time.strftime("%H:%M:%S")
+        self.log.append(f"{stamp} {msg}")
+        print(f"[experiment {stamp}] {msg}", flush=True)
+
+    # -- stages -----------------------------------------------------------------
+    def record(self, name: str, noise: float) -> Path:
+        from cloudaug.sim import record_drive
+        p = self.profile
+        out = self.cache / "drives" / f"{name}-{_key(p.record_frames, noise, p.seed)}"
+        if not (out / "gt" / "steer.txt").is_file():
+            self.say(f"recording {name} ({p.record_frames} frames, noise {noise})")
+            record_drive(out, town="town01", frames=p.record_frames, seed=p.seed, noise=noise,
+                         overwrite=True, progress=self.progress)
+        return out
+
+    def dataset(self, drive: Path, config: str, depth_mode: str) -> Path:
+        from cloudaug.pipeline import generate
+        p = self.profile
+        values = {**self.dataset_values, **CONFIGS[config], "seed": p.seed, "clouds.num_points": p.num_points,
+                  "poses.source": str(drive / "gt" / "poses.txt") if p.poses == "gt" else "colmap",
+                  "depth.source": "selfsup" if depth_mode == "selfsup" else str(drive / "gt" / "depth"),
+                  "depth.profile": p.depth_profile}
+        try:
+            cfg = load_config(values=values)
+        except ConfigError as e:
+            raise CloudaugError(f"experiment config {config!r}: {e}") from None
+        out = self.cache / "datasets" / f"{config}-{depth_mode}-{cfg.hash()[:12]}.zarr"
+        if not out.exists():
+            self.say(f"generating {config} / {depth_mode}")
+            out.parent.mkdir(parents=True, exist_ok=True)
+            # one work folder per drive: poses and the depth network are shared by every config
+            generate(drive, out, cfg, work=self.cache / "work" / drive.name, progress=self.progress)
+        return out
+
+    def train(self, dataset: Path, name: str) -> Path:
+        from cloudaug.model import train_pointnet
+        p = self.profile
+        out = self.cache / "models" / f"{name}-{_key(dataset.name, p.model_profile, p.epochs, p.seed)}.pt"
+        if not out.exists():
+            self.say(f"training PointNet {name}")
+            out.parent.mkdir(parents=True, exist_ok=True)
+            train_pointnet(dataset, out, profile=p.model_profile, epochs=p.epochs, seed=p.seed,
+                           progress=self.progress, log=None)
+        return out
+
+    def train_rgb(self, drive: Path, name: str) -> Path:
+        from cloudaug.model import train_rgb_baseline
+        p = self.profile
+        out = self.cache / "models" / f"{name}-{_key(drive.name, p.rgb_profile, p.seed)}.pt"
+        if not out.exists():
+            self.say(f"training {name}")
+            out.parent.mkdir(parents=True, exist_ok=True)
+            train_rgb_baseline(drive, out, profile=p.rgb_profile, seed=p.seed, progress=self.progress, log=None)
+        return out
+
+    def evaluate(self, model: Path, depth_mode: str, town: str, noise: float = 0.0,
+                 depth_model: Path | None = None) -> dict:
+        from cloudaug.model import load_policy
+        from cloudaug.sim import evaluate
+        p = self.profile
+        out = self.cache / "evals" / f"{model.stem}-{depth_mode}-{town}-{noise}-{_key(p.episodes, p.eval_frames, p.seed)}.json"
+        if out.exists():
+            return json.loads(out.read_text())
+        self.say(f"evaluating {model.stem} on {town} ({depth_mode}, noise {noise})")
+        policy = load_policy(model, depth="gt" if depth_mode == "gt_depth" else "selfsup",
+                             depth_model=depth_model, seed=p.seed)
+        t0 = time.perf_counter()
+        res = evaluate(policy, town=town, episodes=p.episodes, frames=p.eval_frames, noise=noise, seed=p.seed)
+        res["wall_s"] = time.perf_counter() - t0
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(json.dumps(res))
+        return res
+
+
+def _depth_model_of(dataset: Path) -> Path | None:
+    from cloudaug.data import open_dataset
+    with open_dataset(dataset) as r:
+        q = r.attrs.get("quality") or {}
+    mp = (q.get("depth") or {}).get("model_path")
+    return Path(mp) if mp else None
+
+
+def run_experiment(config_file: str | Path | None = None, profile: str = "fast", cache: str | Path = "experiment_cache",
+                   results_dir: str | Path = "docs/results", progress: bool = True,
+                   configs: list[str] | None = None) -> dict:
+    if profile not in PROFILES:
+        raise CloudaugError(f"unknown experiment profile {profile!r} (choose from {', '.join(PROFILES)})")
+    dataset_values, overrides = load_experiment_file(config_file)
+    prof = PROFILES[profile]
+    try:
+        prof = dataclasses.replace(prof, **{k: tuple(v) if isinstance(v, list) else v for k, v in overrides.items()})
+    except TypeError as e:
+        raise CloudaugError(f"{config_file}: experiment section: {e}") from None
+    if configs:
+        unknown = [c for c in configs if c not in CONFIGS and c not in RGB_CONFIGS]
+        if unknown:
+            raise CloudaugError(f"unknown configuration(s) {', '.join(unknown)}")
+    chosen = [c for c in prof.configs if not configs or c in configs]
+    rgb_chosen = [c for c in RGB_CONFIGS if not configs or c in configs]
+    ex = Experiment(prof, _flatten(dataset_values), Path(cache), progress=progress)
+    ex.cache.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+
+    drive = ex.record("train", 0.0)
+    table: dict[str, dict] = {}
+    models: dict[tuple[str, str], Path] = {}
+    depth_model = None
+    for mode in DEPTH_MODES:
+        for c in chosen:
+            ds = ex.dataset(drive, c, mode)
+            if mode == "selfsup" and depth_model is None:
+                depth_model = _depth_model_of(ds)
+            models[(c, mode)] = ex.train(ds, f"{c}-{mode}")
+    rgb_models = {}
+    if "supervised_rgb" in rgb_chosen:
+        rgb_models["supervised_rgb"] = ex.train_rgb(drive, "supervised_rgb")
+    if "supervised_rgb_noise_injection" in rgb_chosen:
+        noisy = ex.record("train_noise", prof.noise_injection)
+        rgb_models["supervised_rgb_noise_injection"] = ex.train_rgb(noisy, "supervised_rgb_noise_injection")
+
+    for c in chosen:
+        table[c] = {}
+        for town in TOWNS:
+            table[c][town] = {mode: ex.evaluate(models[(c, mode)], mode, town, 0.0, depth_model)["ratio_on_lane"]
+                              for mode in DEPTH_MODES}
+    for c, m in rgb_models.items():
+        table[c] = {}
+        for town in TOWNS:
+            r = ex.evaluate(m, "rgb", town, 0.0)["ratio_on_lane"]
+            table[c][town] = {mode: r for mode in DEPTH_MODES}     # RGB baselines use no depth
+
+    perturbation: dict[str, dict] = {}
+    pert_models = {"ours": models.get(("ours", "selfsup")), "supervised_rgb": rgb_models.get("supervised_rgb")}
+    for name, m in pert_models.items():
+        if m is None:
+            continue
+        perturbation[name] = {}
+        for town in prof.perturbation_towns:
+            mode = "selfsup" if name == "ours" else "rgb"
+            perturbation[name][town] = {f"{x:g}": ex.evaluate(m, mode, town, x, depth_model)["ratio_on_lane"]
+                                        for x in prof.perturbation}
+
+    result = {
+        "profile": prof.name, "profile_settings": {k: (list(v) if isinstance(v, tuple) else v)
+                                                   for k, v in dataclasses.asdict(prof).items()},
+        "configs": table, "perturbation": perturbation,
+        "mean_over_towns": {c: {mode: float(np.mean([table[c][t][mode] for t in TOWNS])) for mode in DEPTH_MODES}
+                            for c in table},
+        "wall_time_s": round(time.perf_counter() - t0, 1),
+        "cloudaug_version": __version__, "machine": platform.platform(), "seed": prof.seed,
+        "command": f"cloudaug experiment --config {config_file} --profile {profile}",
+        "log": ex.log,
+    }
+    write_results(result, ex, Path(results_dir), drive, models, rgb_models, depth_model)
+    return result
+
+
+def write_results(result: dict, ex: Experiment, results_dir: Path, drive: Path, models: dict,
+                  rgb_models: dict, depth_model: Path | None) -> None:
+    from cloudaug.experiment_report import write_report
+    results_dir.mkdir(parents=True, exist_ok=True)
+    (results_dir / "experiment.json").write_text(json.dumps({k: v for k, v in result.items() if k != "log"},
+                                                            indent=2) + "\n")
+    write_report(result, ex, results_dir, models, rgb_models, depth_model)

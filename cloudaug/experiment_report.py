@@ -1,0 +1,136 @@
+"""docs/results/experiment.md: the table, the perturbation plot and BEV paths on one start."""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+LABELS = {
+    "ours": "Ours", "single_trajectory": "Single trajectory", "shift_only": "Shift only (no alignment / fill-in)",
+    "no_edge_filter": "Full cloud (no edge filter)", "no_max_depth": "No max distance",
+    "all_prior_points": "All prior points", "supervised_rgb": "Supervised RGB",
+    "supervised_rgb_noise_injection": "Supervised RGB + noise injection",
+}
+
+
+def _plot_perturbation(result: dict, out: Path) -> None:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 4), dpi=110)
+    for name, towns in result["perturbation"].items():
+        for town, curve in towns.items():
+            xs = [float(k) * 100 for k in curve]
+            ax.plot(xs, list(curve.values()), "o-", label=f"{LABELS.get(name, name)} ({town})")
+    ax.set_xlabel("steering noise (% of max steering)")
+    ax.set_ylabel("ratio on lane")
+    ax.set_ylim(0, 1.02)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(out)
+    plt.close(fig)
+
+
+def _plot_paths(ex, pairs: list[tuple[str, Path, str]], town: str, out: Path, depth_model) -> None:
+    """BEV paths of several policies from the first evaluation start of `town`."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from cloudaug.sim import build_town
+
+    t = build_town(town)
+    g = t.ground_map[::8, ::8]
+    lo, hi = t.bounds
+    img = np.full(g.shape + (3,), 0.85)
+    img[g != 4] = (0.35, 0.35, 0.38)
+    img[g == 3] = (1.0, 1.0, 1.0)
+    fig, ax = plt.subplots(figsize=(8, 8 * g.shape[0] / g.shape[1] + 0.5), dpi=110)
+    ax.imshow(img, origin="lower", extent=(lo[0], hi[0], lo[1], hi[1]))
+    starts = []
+    for (label, model, mode), color in zip(pairs, ("tab:green", "tab:red", "tab:blue")):
+        res = ex.evaluate(model, mode, town, 0.0, depth_model)
+        ep = res["episodes"][0]
+        P = np.asarray(ep.get("path", []))
+        if len(P):
+            ax.plot(P[:, 0], P[:, 1], "-", color=color, lw=2, label=f"{label}: {ep['ratio_on_lane']:.2f}")
+            starts.append(P[0])
+    if starts:
+        c = np.mean(starts, axis=0)
+        ax.set_xlim(c[0] - 45, c[0] + 45)
+        ax.set_ylim(c[1] - 45, c[1] + 45)
+    ax.set_title(f"{town}, first unseen start: ratio on lane per policy")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(out)
+    plt.close(fig)
+
+
+def write_report(result: dict, ex, results_dir: Path, models: dict, rgb_models: dict, depth_model) -> None:
+    _plot_perturbation(result, results_dir / "experiment_perturbation.png")
+    town = "town01"
+    ours = models.get(("ours", "selfsup"))
+    if ours is not None:
+        pairs = [("ours", ours, "selfsup")]
+        if ("single_trajectory", "selfsup") in models:
+            pairs.append(("single trajectory", models[("single_trajectory", "selfsup")], "selfsup"))
+        if "supervised_rgb" in rgb_models:
+            pairs.append(("supervised RGB", rgb_models["supervised_rgb"], "rgb"))
+        _plot_paths(ex, pairs, town, results_dir / "experiment_paths.png", depth_model)
+
+    rows = ["| configuration | town01 selfsup | town01 true depth | town02 selfsup | town02 true depth | mean selfsup |",
+            "|---|---|---|---|---|---|"]
+    for c, towns in result["configs"].items():
+        cells = [f"{towns[t][m]:.3f}" for t in ("town01", "town02") for m in ("selfsup", "gt_depth")]
+        rows.append(f"| {LABELS.get(c, c)} | " + " | ".join(cells) +
+                    f" | {result['mean_over_towns'][c]['selfsup']:.3f} |")
+    prow = ["| policy | town | " + " | ".join(f"{float(k) * 100:g} %" for k in
+                                              next(iter(next(iter(result['perturbation'].values())).values()))) + " |"]
+    prow.append("|---|---|" + "---|" * (len(prow[0].split("|")) - 4))
+    for name, towns in result["perturbation"].items():
+        for town, curve in towns.items():
+            prow.append(f"| {LABELS.get(name, name)} | {town} | " + " | ".join(f"{v:.3f}" for v in curve.values()) + " |")
+    s = result["profile_settings"]
+    text = f"""# The paper's experiment in the built-in simulator
+
+Made by `{result['command']}` (profile `{result['profile']}`: {s.get('note', '')}),
+cloudaug {result['cloudaug_version']}, seed {result['seed']}, wall time {result['wall_time_s'] / 60:.1f} min
+on {result['machine']}. The numbers in `experiment.json` are the same.
+
+Ratio on lane (fraction of frames whose whole footprint is inside the own lane, a
+collision ending the episode) over the unseen evaluation starts of each town
+({s['episodes'] or 'all'} episodes x {s['eval_frames']} frames per town). "selfsup": the
+datasets and the closed loop use depth from the self-supervised network trained on the
+training drive; "true depth": the simulator's depth. The RGB baselines use no depth, so
+they show one score under both.
+
+{chr(10).join(rows)}
+
+## Steering noise (perturbation study)
+
+Uniform noise of ±X x max steering added to every command (self-supervised depth).
+
+{chr(10).join(prow)}
+
+![perturbation](experiment_perturbation.png)
+
+## Paths on one unseen start
+
+![paths](experiment_paths.png)
+
+## Settings
+
+```
+{json.dumps(s, indent=2)}
+```
+
+## Log
+
+```
+{chr(10).join(result.get('log', []))}
+```
+"""
+    (results_dir / "experiment.md").write_text(text)

@@ -1,0 +1,17 @@
+# The paper's experiment (cloudaug experiment --config datasets/paper.yaml).
+# dataset: the generate config every configuration starts from (ablations change one thing each).
+# experiment: overrides of the profile (see cloudaug/experiment.py: ExperimentProfile).
+dataset:
+  seed: 0
+  clouds:
+    max_depth: 20.0
+  trajectories:
+    num: 10
+    min_offset: -2.0
+    max_offset: 2.0
+    fill_in: missing
+  labels:
+    lookahead_m: 5.0
+    wheelbase_m: 2.5        # the simulator car's; alpha = 2 L / lookahead^2 (pure pursuit)
+    max_steer_rad: 0.6
+experiment: {}
