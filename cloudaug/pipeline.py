@@ -15,7 +15,7 @@ import hashlib
 import json
 import os
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -263,7 +263,7 @@ def generate(inputs, out: str | Path, cfg: Config, work: str | Path | None = Non
     identical datasets.
     """
     from cloudaug.executor import make_executor
-    from cloudaug.shards import DatasetContent, write_dataset
+    from cloudaug.shards import write_dataset
 
     out = Path(out)
     if (out.exists() or out.is_symlink()) and not overwrite:

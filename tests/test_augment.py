@@ -7,7 +7,7 @@ from analytic import render_depth, straight_drive
 from cloudaug.augment import Drive, lateral_motions, reach_distance, synthesize_frame
 from cloudaug.clouds import depth_to_cloud
 from cloudaug.config import CloudsConfig, TrajectoriesConfig
-from cloudaug.geometry import Camera, T_x, in_image, make_T, project, rot_y, se3_inverse, transform_points
+from cloudaug.geometry import Camera, T_x, in_image, make_T, project, rot_y, transform_points
 
 H = 1.5
 CAM = Camera.from_fov(640, 192, 90)

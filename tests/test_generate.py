@@ -1,5 +1,4 @@
 """`cloudaug generate` end to end on an analytic drive (pose file + depth folder)."""
-import json
 import subprocess
 import sys
 

@@ -9,7 +9,6 @@ import pytest
 from click.testing import CliRunner
 
 from cloudaug.cli import main
-from cloudaug.data import open_dataset
 from cloudaug.inspect import export_ply, show, summary, validate
 from cloudaug.shards import DatasetContent, write_dataset
 from cloudaug.shards.synthetic import synthetic_content

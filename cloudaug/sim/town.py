@@ -15,7 +15,7 @@ Routes: ``loop_ccw`` and ``loop_cw`` drive the loop in either direction, each in
 from __future__ import annotations
 
 import functools
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import cv2
 import numpy as np
