@@ -1,0 +1,58 @@
+import json
+
+import pytest
+
+from cloudaug import CloudaugError
+from cloudaug.config import load_config
+from cloudaug.experiment import CONFIGS, PROFILES, RGB_CONFIGS, load_experiment_file, run_experiment
+
+
+def test_every_ablation_changes_exactly_what_it_names():
+    base = load_config()
+    hashes = {load_config(values=v).hash() for v in CONFIGS.values()}
+    assert len(hashes) == len(CONFIGS)                   # all different, "ours" = the defaults
+    assert load_config(values=CONFIGS["ours"]).hash() == base.hash()
+    assert load_config(values=CONFIGS["single_trajectory"]).trajectories.offset_list() == []
+    assert load_config(values=CONFIGS["shift_only"]).trajectories.fill_in == "none"
+    assert load_config(values=CONFIGS["no_edge_filter"]).clouds.edge_filter is False
+    assert load_config(values=CONFIGS["all_prior_points"]).trajectories.fill_in == "all"
+    assert load_config(values=CONFIGS["no_max_depth"]).clouds.max_depth > 100
+    assert set(RGB_CONFIGS) == {"supervised_rgb", "supervised_rgb_noise_injection"}
+
+
+def test_paper_profile_uses_the_papers_settings():
+    p = PROFILES["paper"]
+    assert p.num_points == 4096 and p.model_profile == "paper" and p.poses == "colmap"
+    assert p.perturbation == (0.0, 0.05, 0.1, 0.2, 0.3)
+
+
+def test_experiment_file_errors(tmp_path):
+    p = tmp_path / "e.yaml"
+    p.write_text("datasett: {}\n")
+    with pytest.raises(CloudaugError, match="e.yaml: unknown section.*datasett"):
+        load_experiment_file(p)
+    p.write_text("experiment: {episodes: 1, colour: red}\n")
+    with pytest.raises(CloudaugError, match="e.yaml: experiment section"):
+        run_experiment(p, "fast", tmp_path / "cache", tmp_path / "res", progress=False)
+    with pytest.raises(CloudaugError, match="unknown experiment profile"):
+        run_experiment(None, "huge", tmp_path / "cache", tmp_path / "res")
+
+
+@pytest.mark.slow
+def test_tiny_experiment_end_to_end(tmp_path):
+    cfg = tmp_path / "tiny.yaml"
+    cfg.write_text("""
+dataset: {labels: {lookahead_m: 5.0, wheelbase_m: 2.5}}
+experiment: {record_frames: 100, episodes: 1, eval_frames: 15, perturbation: [0.0, 0.2],
+             perturbation_towns: [town01], depth_profile: fast, epochs: 1, num_points: 256,
+             configs: [ours, single_trajectory]}
+""")
+    res = run_experiment(cfg, "fast", tmp_path / "cache", tmp_path / "res", progress=False)
+    out = json.loads((tmp_path / "res" / "experiment.json").read_text())
+    assert set(out["configs"]) == {"ours", "single_trajectory", *RGB_CONFIGS}
+    for c, towns in out["configs"].items():
+        for t in ("town01", "town02"):
+            assert 0.0 <= towns[t]["selfsup"] <= 1.0 and 0.0 <= towns[t]["gt_depth"] <= 1.0
+    assert set(out["perturbation"]) == {"ours", "supervised_rgb"}
+    assert (tmp_path / "res" / "experiment.md").read_text().count("|") > 20
+    assert res["configs"] == out["configs"]
