@@ -72,7 +72,8 @@ def test_metrics_measure_errors():
     T_est[30, :3, :3] = T_est[30, :3, :3] @ rot_y(np.radians(6.0))   # one bad rotation
     m = trajectory_metrics(T_est, T_gt)
     assert m["rot_err_max_deg"] == pytest.approx(6.0, abs=0.2)
-    assert m["rot_err_deg"] == pytest.approx(6.0 / 60, abs=0.05)
+    assert 0.05 < m["rot_err_deg"] < 0.3         # the global alignment shares out one outlier
+    assert m["rot_err_sim3_deg"] == pytest.approx(6.0 / 60, abs=0.05)
     assert m["rpe_rot_deg"] > 0.1
     T_est = T_gt.copy()
     T_est[:, 0, 3] += 0.1 * np.sin(np.arange(60))  # lateral jitter

@@ -83,6 +83,7 @@ def match_sequential(db_path: Path, overlap: int, quadratic_overlap: bool, num_t
     mo.num_threads = num_threads
     mo.use_gpu = False
     vo = pc.TwoViewGeometryOptions()
+    vo.compute_relative_pose = True    # kept for the mapper-independent consistency check
     ro = vo.ransac
     ro.random_seed = int(seed)
     vo.ransac = ro
@@ -197,10 +198,59 @@ def model_poses(rec, name_to_frame: dict[str, int]) -> dict[int, np.ndarray]:
 
 def model_points(rec, min_track: int = 3, max_error_px: float = 2.0) -> np.ndarray:
     """Sparse 3D points (M, 3) seen in >= min_track images with reprojection error <= max_error_px."""
-    pts = [p.xyz for p in rec.points3D.values() if p.track.length() >= min_track and p.error <= max_error_px]
-    return np.asarray(pts, dtype=np.float64).reshape(-1, 3)
+    pts = [(pid, p.xyz) for pid, p in rec.points3D.items() if p.track.length() >= min_track and p.error <= max_error_px]
+    pts.sort(key=lambda x: x[0])            # by id: the same order in memory and read back from disk
+    return np.asarray([x for _, x in pts], dtype=np.float64).reshape(-1, 3)
 
 
 def model_camera(rec) -> dict:
     cam = next(iter(rec.cameras.values()))
     return {"model": str(cam.model).split(".")[-1], "params": [float(v) for v in cam.params]}
+
+
+def two_view_consistency(rec, db_path: Path, name_to_frame: dict[str, int], max_gap: int = 10,
+                         min_inliers: int = 50, bad_deg: float = 3.0) -> dict:
+    """Compare the model's relative rotations with the two-view geometries of the database.
+
+    Each verified pair of nearby frames has its own essential-matrix rotation, estimated
+    before and independently of any mapper. A sound model agrees with them to a fraction of
+    a degree; a model bent at a turn (a known failure on forward motion, with an unremarkable
+    reprojection error) disagrees by degrees around the break. Returns the median and 95th
+    percentile disagreement, the share of pairs above `bad_deg` and the frames involved.
+    """
+    pc = _pycolmap()
+    db = pc.Database.open(db_path)
+    try:
+        id_to_name = {im.image_id: im.name for im in db.read_all_images()}
+        pair_ids, tvgs = db.read_two_view_geometries()
+    finally:
+        db.close()
+    calibrated = pc.TwoViewGeometryConfiguration.CALIBRATED  # essential matrix: a trustworthy rotation
+    poses = {}
+    for img in rec.images.values():
+        if img.has_pose:
+            M = np.eye(4)
+            M[:3, :4] = img.cam_from_world().matrix()
+            poses[img.name] = M
+    errs, bad_frames = [], set()
+    for pid, g in zip(pair_ids, tvgs):
+        if g.cam2_from_cam1 is None or len(g.inlier_matches) < min_inliers or g.config != calibrated:
+            continue
+        i1, i2 = pc.pair_id_to_image_pair(pid)
+        n1, n2 = id_to_name.get(i1), id_to_name.get(i2)
+        if n1 not in poses or n2 not in poses or n1 not in name_to_frame or n2 not in name_to_frame:
+            continue
+        if abs(name_to_frame[n1] - name_to_frame[n2]) > max_gap:
+            continue
+        R_model = poses[n2][:3, :3] @ poses[n1][:3, :3].T
+        R_tv = np.asarray(g.cam2_from_cam1.rotation.matrix())
+        c = (np.trace(R_model.T @ R_tv) - 1.0) / 2.0
+        e = float(np.degrees(np.arccos(np.clip(c, -1.0, 1.0))))
+        errs.append(e)
+        if e > bad_deg:
+            bad_frames.update((name_to_frame[n1], name_to_frame[n2]))
+    if not errs:
+        return {"pairs": 0, "median_deg": None, "p95_deg": None, "bad_ratio": None, "bad_frames": []}
+    errs = np.asarray(errs)
+    return {"pairs": int(len(errs)), "median_deg": float(np.median(errs)), "p95_deg": float(np.percentile(errs, 95)),
+            "bad_ratio": float((errs > bad_deg).mean()), "bad_frames": sorted(int(f) for f in bad_frames)}

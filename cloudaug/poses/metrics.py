@@ -83,7 +83,9 @@ def trajectory_metrics(T_est: np.ndarray, T_gt: np.ndarray, rpe_delta: int = 1) 
 
     - ate_m: RMSE of camera-centre error after Sim(3) alignment; ate_pct_of_path: the same
       in % of the true path length; ate_max_m: its largest value.
-    - rot_err_deg: mean orientation error after the alignment; rot_err_max_deg.
+    - rot_err_deg: mean orientation error after the best global rotation of the orientations
+      (rot_err_max_deg its largest value); rot_err_sim3_deg: the same under the position-based
+      Sim(3), which on a short or straight drive also holds the fit's uncertain roll.
     - rpe_trans_m, rpe_rot_deg: RMSE translation and mean rotation error of the relative
       motion over `rpe_delta` frames, on the aligned estimate (so scale is factored out).
     - scale_error_pct: (s - 1) · 100 with s the alignment scale, i.e. how far the metric
@@ -98,7 +100,13 @@ def trajectory_metrics(T_est: np.ndarray, T_gt: np.ndarray, rpe_delta: int = 1) 
     s, R, t = align_sim3(T_est, T_gt)
     A = apply_sim3(T_est, s, R, t)
     err = np.linalg.norm(A[:, :3, 3] - T_gt[:, :3, 3], axis=1)
-    rot = rotation_angle_deg(np.swapaxes(T_gt[:, :3, :3], 1, 2) @ A[:, :3, :3])
+    # Orientation error after the best global rotation of the orientations themselves: the
+    # position fit leaves the roll about a (nearly) straight path poorly determined, which
+    # would show up here as a constant error the camera orientations do not have.
+    Rg, Re = T_gt[:, :3, :3], T_est[:, :3, :3]
+    R_rot = _mean_rotation(Rg @ np.swapaxes(Re, 1, 2))
+    rot = rotation_angle_deg(np.swapaxes(Rg, 1, 2) @ (R_rot @ Re))
+    rot_pos = rotation_angle_deg(np.swapaxes(Rg, 1, 2) @ A[:, :3, :3])
     L = path_length(T_gt)
     d = max(1, min(int(rpe_delta), len(T_est) - 1))
     rel_gt = se3_inverse(T_gt[:-d]) @ T_gt[d:]
@@ -113,6 +121,7 @@ def trajectory_metrics(T_est: np.ndarray, T_gt: np.ndarray, rpe_delta: int = 1) 
         "ate_pct_of_path": float(100.0 * ate / L) if L > 0 else float("nan"),
         "rot_err_deg": float(rot.mean()),
         "rot_err_max_deg": float(rot.max()),
+        "rot_err_sim3_deg": float(rot_pos.mean()),
         "rpe_trans_m": float(np.sqrt(np.mean(np.sum(E[:, :3, 3] ** 2, axis=1)))),
         "rpe_rot_deg": float(rotation_angle_deg(E[:, :3, :3]).mean()),
         "scale_error_pct": float(100.0 * (s - 1.0)),

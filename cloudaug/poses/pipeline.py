@@ -53,6 +53,15 @@ def _say(progress: bool, msg: str) -> None:
         print(f"[poses] {msg}", flush=True)
 
 
+def _times(sequence) -> np.ndarray:
+    """Frame timestamps, or frame indices when they are missing or not increasing."""
+    F = len(sequence.images)
+    ts = np.asarray(getattr(sequence, "timestamps", np.arange(F)), dtype=np.float64)
+    if not (len(ts) == F and np.all(np.diff(ts) > 0)):
+        ts = np.arange(F, dtype=np.float64)
+    return ts
+
+
 def _fingerprint(*parts) -> str:
     h = hashlib.sha256()
     for p in parts:
@@ -116,15 +125,54 @@ def ground_truth_metrics(sequence, T_wc: np.ndarray) -> dict | None:
     return m
 
 
-def rotation_jumps(T_wc: np.ndarray, factor: float = 6.0, floor_deg: float = 1.5) -> list[int]:
-    """Frames whose rotation step is far above the local typical one: a sign of a broken model."""
+def rotation_jumps(T_wc: np.ndarray, factor: float = 6.0, floor_deg: float = 4.0) -> list[int]:
+    """Frames whose rotation step from the previous frame exceeds max(floor_deg, factor x the
+    median step): no car turns like that between two frames, a broken model does."""
     from cloudaug.geometry import rotation_angle_deg
-    R = T_wc[:, :3, :3]
+    R = np.asarray(T_wc)[:, :3, :3]
     if len(R) < 5:
         return []
     step = rotation_angle_deg(np.swapaxes(R[:-1], 1, 2) @ R[1:])
-    med = np.array([np.median(step[max(0, i - 5): i + 6]) for i in range(len(step))])
-    return [int(i + 1) for i in np.nonzero(step > np.maximum(factor * med, floor_deg))[0]]
+    thr = max(floor_deg, factor * float(np.median(step)))
+    return [int(i + 1) for i in np.nonzero(step > thr)[0]]
+
+
+def translation_jumps(T_wc: np.ndarray, times: np.ndarray, ratio: float = 3.0, window: int = 5) -> list[int]:
+    """Frames whose speed differs from the local median speed by more than `ratio` times."""
+    c = np.asarray(T_wc)[:, :3, 3]
+    if len(c) < 2 * window:
+        return []
+    v = np.linalg.norm(np.diff(c, axis=0), axis=1) / np.maximum(np.diff(times), 1e-9)
+    ref = np.median(v)
+    out = []
+    for i in range(len(v)):
+        nb = np.concatenate([v[max(0, i - window): i], v[i + 1: i + 1 + window]])
+        m = np.median(nb)
+        if m > 0.1 * ref and (v[i] > ratio * m or v[i] < m / ratio):
+            out.append(int(i + 1))
+    return out
+
+
+def model_checks(rec, db_path: Path, name_to_frame: dict[str, int], times: np.ndarray) -> dict:
+    """Signals of a bad model that need no ground truth (see colmap.two_view_consistency)."""
+    poses = colmap.model_poses(rec, name_to_frame)
+    idx = np.array(sorted(poses), dtype=np.int64)
+    T = np.stack([poses[i] for i in idx]) if len(idx) else np.zeros((0, 4, 4))
+    tv = colmap.two_view_consistency(rec, db_path, name_to_frame)
+    rj = [int(idx[j]) for j in rotation_jumps(T)] if len(idx) else []
+    tj = [int(idx[j]) for j in translation_jumps(T, times[idx])] if len(idx) else []
+    problems = []
+    if rj:
+        problems.append(f"abrupt rotation at frames {rj[:10]}")
+    if tj:
+        problems.append(f"abrupt speed change at frames {tj[:10]}")
+    # Single essential-matrix rotations are noisy on forward motion (a few are off by
+    # degrees in a sound model), so only a broad disagreement counts.
+    if tv["median_deg"] is not None and (tv["median_deg"] > 0.5 or tv["bad_ratio"] > 0.2):
+        problems.append(f"the model's relative rotations disagree with the two-view geometries (median "
+                        f"{tv['median_deg']:.2f} deg, {100 * tv['bad_ratio']:.0f} % of pairs > 3 deg, "
+                        f"frames {tv['bad_frames'][:10]})")
+    return {"rotation_jumps": rj, "translation_jumps": tj, "two_view": tv, "problems": problems}
 
 
 # ----------------------------------------------------------------------------- cache
@@ -174,8 +222,11 @@ def _registration_error(F_key: int, recs: list, mapper: str, tried: list[dict]) 
 
 
 def _run_sfm(sequence, cfg: PosesConfig, root: Path, keys: np.ndarray, refine: bool, seed: int,
-             progress: bool, timings: dict) -> tuple[object, dict, list[dict]]:
-    """Features, matches and mapping over the keyframes (cached); returns (model, name->frame, attempts)."""
+             progress: bool, timings: dict) -> tuple:
+    """Features, matches and mapping over the keyframes (cached).
+
+    Returns a summary of the chosen model (poses by frame, points, figures), which is cached
+    in `selected_<mapper>.npz/.json`, so a re-run returns it without touching pycolmap."""
     num_threads = int(getattr(cfg, "num_threads", -1))
     image_dir = root / "images"
     db_path = root / "database.db"
@@ -184,6 +235,16 @@ def _run_sfm(sequence, cfg: PosesConfig, root: Path, keys: np.ndarray, refine: b
     cache = _Cache(root, sfm_key)
     names = [colmap.image_name(int(i)) for i in keys]
     name_to_frame = {n: int(i) for n, i in zip(names, keys)}
+    stage = f"selected_{cfg.mapper}_{'fb' if cfg.fallback else 'nofb'}"
+    if cache.done(stage) and (root / f"{stage}.npz").is_file():
+        with np.load(root / f"{stage}.npz") as z:
+            frames, T_reg, points = z["frames"], z["T"], z["points"]
+        summary = json.loads((root / f"{stage}.json").read_text())
+        summary["poses"] = {int(f): T for f, T in zip(frames, T_reg)}
+        summary["points"] = points
+        timings.update(features_s=0.0, matching_s=0.0, mapping_s=0.0)
+        _say(progress, f"resumed the {summary['mapper']} model from {root}")
+        return summary
 
     t = time.perf_counter()
     if not cache.done("features"):
@@ -210,8 +271,9 @@ def _run_sfm(sequence, cfg: PosesConfig, root: Path, keys: np.ndarray, refine: b
 
     need = max(2, int(np.ceil(cfg.min_registered_ratio * len(keys))))
     order = [cfg.mapper] + ([m for m in MAPPERS if m != cfg.mapper] if cfg.fallback else [])
+    ts = _times(sequence)
     attempts: list[dict] = []
-    best = None
+    cands = []
     t = time.perf_counter()
     for mapper in order:
         out_dir = root / f"sparse_{mapper}"
@@ -227,7 +289,7 @@ def _run_sfm(sequence, cfg: PosesConfig, root: Path, keys: np.ndarray, refine: b
             except Exception as e:  # pycolmap raises plain RuntimeError/ValueError on bad input
                 log.warning("%s mapper raised %s", mapper, e)
                 recs = []
-            # models written by the mapper are re-read on resume; keep only the sorted ones
+            # keep the models sorted largest first, so a resumed run reads the same order
             if out_dir.exists():
                 shutil.rmtree(out_dir)
             for k, r in enumerate(recs):
@@ -235,21 +297,40 @@ def _run_sfm(sequence, cfg: PosesConfig, root: Path, keys: np.ndarray, refine: b
                 r.write(out_dir / str(k))
             cache.mark(f"map_{mapper}", True)
         reg = recs[0].num_reg_images() if recs else 0
+        checks = model_checks(recs[0], db_path, name_to_frame, ts) if recs else {"problems": []}
         att = {"mapper": mapper, "registered": int(reg), "num_models": len(recs),
                "model_sizes": [r.num_reg_images() for r in recs][:10],
                "mean_reproj_error_px": float(recs[0].compute_mean_reprojection_error()) if recs else None,
-               "seconds": time.perf_counter() - ta}
+               "problems": checks["problems"], "seconds": time.perf_counter() - ta}
         attempts.append(att)
         _say(progress, f"{mapper}: {reg}/{len(keys)} keyframes in the largest of {len(recs)} model(s), "
-                       f"reprojection error {att['mean_reproj_error_px'] or float('nan'):.3f} px")
-        if recs and (best is None or reg > best[0].num_reg_images()):
-            best = (recs[0], mapper, recs)
-        if reg >= need:
+                       f"reprojection error {att['mean_reproj_error_px'] or float('nan'):.3f} px"
+                       + (f"; suspect: {'; '.join(checks['problems'])}" if checks["problems"] else ""))
+        if recs:
+            cands.append((recs[0], mapper, recs, checks))
+        if reg >= need and not checks["problems"]:
             break
     timings["mapping_s"] = time.perf_counter() - t
-    if best is None or best[0].num_reg_images() < need:
+    ok = [c for c in cands if c[0].num_reg_images() >= need]
+    if not ok:
+        best = max(cands, key=lambda c: c[0].num_reg_images()) if cands else None
         raise _registration_error(len(keys), best[2] if best else [], cfg.mapper, attempts)
-    return best[0], name_to_frame, attempts
+    # the first sound model in the order asked for; else the one with the fewest problems
+    rec, mapper, recs, checks = min(ok, key=lambda c: (len(c[3]["problems"]) > 0,
+                                                        len(c[3]["rotation_jumps"]) + len(c[3]["translation_jumps"])))
+    poses = colmap.model_poses(rec, name_to_frame)
+    frames = np.array(sorted(poses), dtype=np.int64)
+    summary = {"mapper": mapper, "num_models": len(recs), "attempts": attempts, "checks": checks,
+               "mean_reproj_error_px": float(rec.compute_mean_reprojection_error()),
+               "mean_track_length": float(rec.compute_mean_track_length()),
+               "num_points3D": int(rec.num_points3D()), "camera": colmap.model_camera(rec)}
+    points = colmap.model_points(rec)
+    np.savez(root / f"{stage}.npz", frames=frames, T=np.stack([poses[int(f)] for f in frames]), points=points)
+    (root / f"{stage}.json").write_text(json.dumps(summary, indent=1, default=float))
+    cache.mark(stage)
+    summary["poses"] = {int(f): poses[int(f)] for f in frames}
+    summary["points"] = points
+    return summary
 
 
 # ----------------------------------------------------------------------------- main
@@ -312,28 +393,22 @@ def estimate_poses(sequence, cfg: PosesConfig | None = None, work_dir: Path | st
     _say(progress, f"{len(keys)} keyframes of {F} frames (min flow {cfg.keyframe_min_flow_px} px)")
     refine = _refine_intrinsics(sequence, cfg)
 
-    rec, name_to_frame, attempts = _run_sfm(sequence, cfg, root, keys, refine, seed, progress, timings)
-    mapper = attempts[-1]["mapper"] if attempts[-1]["registered"] == rec.num_reg_images() else cfg.mapper
-    for a in attempts:
-        if a["registered"] == rec.num_reg_images():
-            mapper = a["mapper"]
-            break
+    model = _run_sfm(sequence, cfg, root, keys, refine, seed, progress, timings)
+    mapper, checks, attempts = model["mapper"], model["checks"], model["attempts"]
 
     t = time.perf_counter()
-    poses = colmap.model_poses(rec, name_to_frame)
+    poses = model["poses"]
     reg_frames = np.array(sorted(poses), dtype=np.int64)
     T_key = np.stack([poses[i] for i in reg_frames])
     missing_keys = sorted(set(int(k) for k in keys) - set(reg_frames.tolist()))
-    ts = np.asarray(sequence.timestamps, dtype=np.float64)
-    if not (len(ts) == F and np.all(np.diff(ts) > 0)):
-        ts = np.arange(F, dtype=np.float64)
+    ts = _times(sequence)
     T = interpolate_poses(ts[reg_frames], T_key, ts, max_extrapolate=float(cfg.keyframe_max_gap))
     T[reg_frames] = T_key
     interpolated = np.ones(F, bool)
     interpolated[reg_frames] = False
     gaps = np.diff(reg_frames)
     max_gap = int(max(gaps.max() if len(gaps) else 1, reg_frames[0] + 1, F - reg_frames[-1]))
-    points = colmap.model_points(rec)
+    points = model["points"]
     timings["assemble_s"] = time.perf_counter() - t
 
     t = time.perf_counter()
@@ -349,11 +424,8 @@ def estimate_poses(sequence, cfg: PosesConfig | None = None, work_dir: Path | st
     timings["scale_s"] = time.perf_counter() - t
     timings["total_s"] = time.perf_counter() - t0
 
-    reproj = float(rec.compute_mean_reprojection_error())
-    jumps = rotation_jumps(T)
-    warnings = []
-    if jumps:
-        warnings.append(f"abrupt rotation at frames {jumps[:10]}: the model may be broken there")
+    reproj = model["mean_reproj_error_px"]
+    warnings = list(checks["problems"])
     if reproj > 1.0:
         warnings.append(f"mean reprojection error {reproj:.2f} px is high for fixed intrinsics")
     if missing_keys:
@@ -365,17 +437,19 @@ def estimate_poses(sequence, cfg: PosesConfig | None = None, work_dir: Path | st
         "registered_frames": int(len(reg_frames)),
         "num_keyframes": int(len(keys)),
         "num_frames": int(F),
-        "num_models": int(attempts[-1]["num_models"]) if attempts[-1]["mapper"] == mapper else
-        int(next(a["num_models"] for a in attempts if a["mapper"] == mapper)),
+        "num_models": int(model["num_models"]),
         "mean_reproj_error_px": reproj,
-        "mean_track_length": float(rec.compute_mean_track_length()),
-        "num_points3D": int(rec.num_points3D()),
+        "mean_track_length": model["mean_track_length"],
+        "num_points3D": model["num_points3D"],
         "interpolated_frames": int(interpolated.sum()),
         "max_interpolation_gap": max_gap,
         "intrinsics": "refined" if refine else "fixed",
-        "camera": colmap.model_camera(rec),
+        "camera": model["camera"],
         "attempts": attempts,
-        "rotation_jumps": jumps,
+        "rotation_jumps": checks["rotation_jumps"],
+        "translation_jumps": checks["translation_jumps"],
+        "two_view_rot_median_deg": checks["two_view"]["median_deg"],
+        "two_view_rot_bad_ratio": checks["two_view"]["bad_ratio"],
         "warnings": warnings,
         "timings": timings,
     }

@@ -81,13 +81,15 @@ def camera_heights(T_wc: np.ndarray, points_world: np.ndarray, num_cameras: int 
         fit = _ransac_plane(Q, rng, 300, 0.05, max_normal_deg)
         if fit is None:
             continue
-        # Second pass: only nearby road (within 15 heights ahead), tighter threshold.
+        # Second pass: only the road just ahead (within 10 heights ahead and one height to
+        # either side: the own lane, not the raised kerb and sidewalk), where SfM points are
+        # most accurate.
         h0 = fit[1]
-        Q2 = Q[Q[:, 2] < 15.0 * h0]
+        Q2 = Q[(Q[:, 2] < 10.0 * h0) & (np.abs(Q[:, 0]) < 1.0 * h0) & (Q[:, 1] > 0.3 * h0)]
         if len(Q2) < min_points:
             continue
-        fit2 = _ransac_plane(Q2, rng, 300, 0.03, max_normal_deg)
-        if fit2 is None or fit2[2].sum() < min_points:
+        fit2 = _ransac_plane(Q2, rng, 300, 0.06, max_normal_deg)
+        if fit2 is None or fit2[2].sum() < 20:
             continue
         out[j] = fit2[1]
     return out
