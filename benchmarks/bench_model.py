@@ -49,14 +49,21 @@ class ConvPointNet(nn.Module):
         return out[0] if single else out
 
 
+CPU_TIMES: list[float] = []  # per-step process CPU seconds of the last _median_time call
+
+
 def _median_time(fn, runs: int, steps: int) -> float:
+    """Median wall seconds per call. Also records process CPU seconds per call in CPU_TIMES:
+    on a shared machine, CPU time / threads estimates the uncontended wall time."""
     fn()  # warm-up
-    ts = []
+    ts, cs = [], []
     for _ in range(runs):
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         for _ in range(steps):
             fn()
         ts.append((time.perf_counter() - t) / steps)
+        cs.append((time.process_time() - c) / steps)
+    CPU_TIMES[:] = [statistics.median(cs)]
     return statistics.median(ts)
 
 
@@ -76,6 +83,7 @@ def bench_variant(model: nn.Module, n_points: int, bf16: bool, runs: int, steps:
         opt.step()
 
     t_train = _median_time(step, runs, steps)
+    c_train = CPU_TIMES[0] / torch.get_num_threads()
     model.eval()
     one = x[0]
 
@@ -85,7 +93,9 @@ def bench_variant(model: nn.Module, n_points: int, bf16: bool, runs: int, steps:
             model(one)
 
     t_inf = _median_time(infer, runs, max(5, steps * 3))
-    return {"train_samples_per_s": round(batch / t_train, 2), "infer_ms_per_cloud": round(1000 * t_inf, 2)}
+    c_inf = CPU_TIMES[0] / torch.get_num_threads()
+    return {"train_samples_per_s": round(batch / t_train, 2), "infer_ms_per_cloud": round(1000 * t_inf, 2),
+            "train_samples_per_s_cpu_est": round(batch / c_train, 2), "infer_ms_per_cloud_cpu_est": round(1000 * c_inf, 2)}
 
 
 def bench_steerer(profile: str, runs: int) -> dict:
@@ -96,7 +106,8 @@ def bench_steerer(profile: str, runs: int) -> dict:
 
     cam = Camera.from_fov(640, 192, 90.0)
     p = get_profile(profile)
-    st = Steerer(PointNet(p.model), CloudsConfig(), cam, 0.5, 0.6, p.train.num_points, depth_mode="gt")
+    st = Steerer(PointNet(p.model), CloudsConfig(), cam, 0.5, 0.6, p.train.num_points, depth_mode="gt",
+                 threads=torch.get_num_threads())
     v, u = np.mgrid[0:cam.height, 0:cam.width].astype(np.float64)
     y = (v - cam.cy) / cam.fy
     z = np.where(y > 1e-3, 1.5 / np.maximum(y, 1e-3), 60.0)
@@ -115,8 +126,14 @@ def main() -> None:
     ap.add_argument("--runs", type=int, default=5)
     ap.add_argument("--steps", type=int, default=3)
     ap.add_argument("--profiles", default="fast,paper")
+    ap.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's)")
     ap.add_argument("--quick", action="store_true", help="default variant only, 3 runs x 2 steps")
+    ap.add_argument("--variants", default=None,
+                    help="comma list (default: all): linear_layernorm_bf16, linear_layernorm_fp32, "
+                         "linear_batchnorm_bf16, linear_batchnorm_fp32, conv1d_batchnorm_fp32")
     a = ap.parse_args()
+    if a.threads:
+        torch.set_num_threads(a.threads)
     if a.quick:
         a.runs, a.steps = 3, 2
     out = {"benchmark": "model", "torch": torch.__version__, "threads": torch.get_num_threads(),
@@ -130,6 +147,11 @@ def main() -> None:
         if not a.quick:
             variants += [("linear_layernorm_fp32", "layer", False), ("linear_batchnorm_bf16", "batch", True),
                          ("linear_batchnorm_fp32", "batch", False), ("conv1d_batchnorm_fp32", None, False)]
+        if a.variants:
+            keep = set(a.variants.split(","))
+            variants = [v for v in [("linear_layernorm_bf16", "layer", True), ("linear_layernorm_fp32", "layer", False),
+                                    ("linear_batchnorm_bf16", "batch", True), ("linear_batchnorm_fp32", "batch", False),
+                                    ("conv1d_batchnorm_fp32", None, False)] if v[0] in keep]
         for vname, norm, bf16 in variants:
             torch.manual_seed(0)
             if norm is None:
@@ -138,8 +160,8 @@ def main() -> None:
                 import dataclasses
                 m = PointNet(dataclasses.replace(p.model, norm=norm))
             res["variants"][vname] = bench_variant(m, n, bf16, a.runs, a.steps)
-        d = res["variants"]["linear_layernorm_bf16"]
-        res["default"] = {"variant": "linear_layernorm_bf16", **d}
+        if "linear_layernorm_bf16" in res["variants"]:
+            res["default"] = {"variant": "linear_layernorm_bf16", **res["variants"]["linear_layernorm_bf16"]}
         res.update(bench_steerer(name, a.runs))
         out["profiles"][name] = res
     out["load_avg_1min_at_end"] = round(__import__("os").getloadavg()[0], 2)

@@ -28,10 +28,11 @@ from cloudaug import CloudaugError
 @click.option("--mirror/--no-mirror", default=None, help="Mirror augmentation (x -> -x, label negated).")
 @click.option("--workers", type=int, default=None, help="DataLoader workers (default 0).")
 @click.option("--device", default=None, help="torch device (default cpu).")
+@click.option("--threads", type=int, default=None, help="torch CPU threads (default: torch's; 1 can be faster on a busy CPU).")
 @click.option("--json", "as_json", is_flag=True, help="Print the final metrics as JSON.")
 @click.option("--quiet", is_flag=True, help="No progress bar or per-epoch lines.")
 def train_cmd(inputs, out, model_kind, profile, epochs, batch_size, lr, seed, patience, num_points, bf16, mirror,
-              workers, device, as_json, quiet):
+              workers, device, threads, as_json, quiet):
     """Train a steering model on DATASET and write the best checkpoint to --out.
 
     Each epoch reports the validation loss (MSE of Δx, m²) and MAE (m and degrees of
@@ -54,7 +55,8 @@ def train_cmd(inputs, out, model_kind, profile, epochs, batch_size, lr, seed, pa
             raise CloudaugError(f"{src}: no such dataset")
         from cloudaug.model.train import train_pointnet
         overrides = {k: v for k, v in {"patience": patience, "num_points": num_points, "bf16": bf16,
-                                       "mirror": mirror, "workers": workers, "device": device}.items() if v is not None}
+                                       "mirror": mirror, "workers": workers, "device": device,
+                                       "threads": threads}.items() if v is not None}
         res = train_pointnet(src, out, profile=profile, epochs=epochs, batch_size=batch_size, lr=lr, seed=seed,
                              train_overrides=overrides, progress=not (quiet or as_json), log=log)
         path, metrics = res.path, res.metrics

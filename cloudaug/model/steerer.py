@@ -62,7 +62,7 @@ class Steerer:
     def __init__(self, model: PointNet, clouds_cfg: CloudsConfig, camera: Camera | None, alpha: float,
                  max_steer_rad: float, num_points: int, depth_model: Any = None, depth_mode: str = "auto",
                  frame_size: tuple[int, int] | None = None, depth_scale: float = 1.0, seed: int = 0,
-                 bf16: bool = False):
+                 bf16: bool = False, threads: int | None = 1):
         if depth_mode not in DEPTH_MODES:
             raise CloudaugError(f"depth mode must be one of {', '.join(DEPTH_MODES)}, got {depth_mode!r}")
         if depth_mode == "selfsup" and depth_model is None:
@@ -81,6 +81,10 @@ class Steerer:
         self.seed = int(seed)
         self.rng = np.random.default_rng(self.seed)
         self.bf16 = bool(bf16)
+        # intra-op threads for the net (None = torch's setting). One cloud is small: on a
+        # shared CPU, 2+ threads waiting at every op's barrier made a 1024-point forward
+        # ~300 ms instead of ~5 ms with 1 thread (docs/model.md).
+        self.threads = threads
         self.name = "pointnet"
         self.last: dict = {}
 
@@ -151,8 +155,15 @@ class Steerer:
     @torch.inference_mode()
     def predict_dx(self, points: np.ndarray) -> float:
         x = torch.from_numpy(np.ascontiguousarray(points, dtype=np.float32))
-        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=self.bf16):
-            dx = self.model(x)
+        old = torch.get_num_threads()
+        if self.threads and self.threads != old:
+            torch.set_num_threads(int(self.threads))
+        try:
+            with torch.autocast("cpu", dtype=torch.bfloat16, enabled=self.bf16):
+                dx = self.model(x)
+        finally:
+            if torch.get_num_threads() != old:
+                torch.set_num_threads(old)
         return float(dx.float())
 
     def steering(self, dx: float) -> float:

@@ -42,6 +42,7 @@ class TrainConfig:
     workers: int = 0            # DataLoader workers (0 = in-process; the CPU is usually shared)
     seed: int = 0
     device: str = "cpu"
+    threads: int | None = None  # torch intra-op threads while training (None = torch's default)
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -267,6 +268,8 @@ def train_pointnet(
     device = tcfg.device
     say = log or (lambda s: None)
 
+    if tcfg.threads:
+        torch.set_num_threads(int(tcfg.threads))
     torch.manual_seed(tcfg.seed)
     np.random.seed(tcfg.seed % (2**32))
     model = PointNet(mcfg)
