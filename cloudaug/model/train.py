@@ -148,8 +148,10 @@ def dataset_meta(path: str | Path) -> dict:
     cfg = attrs.get("config") or {}
     quality = attrs.get("quality") or {}
     depth_q = quality.get("depth") or {}
+    # the factor generation multiplied the predicted depth by (only when it applied one)
+    scale = float(depth_q.get("scale_factor", 1.0) or 1.0) if depth_q.get("scale_applied") else 1.0
     return {"config": cfg, "config_hash": attrs.get("config_hash"), "camera": camera, "path": str(path),
-            "depth_scale": float(depth_q.get("scale_factor", 1.0) or 1.0)}
+            "depth_scale": scale}
 
 
 def open_splits(path: str | Path) -> tuple[Dataset, Dataset | None, Dataset | None, dict]:
