@@ -40,7 +40,17 @@ from cloudaug.geometry import T_x
 from cloudaug.sim import DEFAULT_CAMERA, PurePursuit, Renderer, Vehicle, build_town
 
 ROOT = Path(__file__).resolve().parents[1]
-MODES = ("missing", "all", "none", "visible")
+# the paper's three fill-in modes, and two beyond it: `visible` (all priors, then C's
+# z-buffer over B's dense surface) and `visible+future` (the same with a longer reach and
+# following frames up to 3 m ahead, which saw what C sees in bends and no prior did)
+VARIANTS = {
+    "missing": TrajectoriesConfig(fill_in="missing"),
+    "all": TrajectoriesConfig(fill_in="all"),
+    "none": TrajectoriesConfig(fill_in="none"),
+    "visible": TrajectoriesConfig(fill_in="visible"),
+    "visible+future": TrajectoriesConfig(fill_in="visible", reach_factor=3.0, reach_margin_m=2.0, future_m=3.0),
+}
+MODES = tuple(VARIANTS)
 OFFSETS = (-2.0, -1.0, -0.5, 0.5, 1.0, 2.0)
 COV_R, PREC_R = 0.2, 0.1
 CALIBRATION = {"missing": (0.86, 0.95), "all": (0.96, 0.90), "none": (0.78, 0.95)}
@@ -135,7 +145,7 @@ def main() -> None:
             dense = cKDTree(depth_to_cloud(dense_ren.depth(Tc), dense_ren.camera, ccfg.max_depth + 1.0))
             truth.append((te, full, dense))
         for mode in MODES:
-            out = synthesize_frame(drive, b, motions, big, TrajectoriesConfig(fill_in=mode), seed=0)
+            out = synthesize_frame(drive, b, motions, big, VARIANTS[mode], seed=0)
             for k, s in enumerate(OFFSETS):
                 pts, n_valid = out[k]
                 syn = pts[:min(n_valid, len(pts))]
@@ -196,15 +206,18 @@ def write_report(rows, args, town, drive, example, seconds, ceiling, keep_pictur
     lines.append("Goal (one mode with coverage ≥ 0.95 and precision ≥ 0.95 at ±2 m): "
                  + (f"reached by {', '.join(goal)}" if goal else "not reached at C's resolution")
                  + (f"; with precision_dense by {', '.join(goal_d)}." if goal_d else "; not with precision_dense either."))
-    a2, m2, v2, n2 = (summary[f"{m}@2.0"] for m in ("all", "missing", "visible", "none"))
+    a2, m2, v2, n2, f2 = (summary[f"{m}@2.0"] for m in ("all", "missing", "visible", "none", "visible+future"))
     lines += ["", "Reading: at C's own resolution, precision penalises correct but dense points: prior "
               "frames sample the far road more densely than C's pixel rows (~0.8 m apart at 20 m), so "
               f"`all` drops to {a2['precision']:.3f} there but reaches {a2['precision_dense']:.3f} against "
-              f"the dense render. `none` loses the strip C sees beyond B's image (coverage "
-              f"{n2['coverage']:.3f}); `missing` recovers most of it ({m2['coverage']:.3f}) and `visible` "
-              f"keeps that coverage ({v2['coverage']:.3f}) with the highest precision "
-              f"({v2['precision']:.3f} / {v2['precision_dense']:.3f}); bends are harder than straights "
-              "for every fill-in mode (the priors are rotated away from C's view)."]
+              f"the dense render, which measures 'on a surface C sees' more faithfully. `none` loses the "
+              f"strip C sees beyond B's image (coverage {n2['coverage']:.3f}); `missing` recovers part of "
+              f"it ({m2['coverage']:.3f}), `all` more ({a2['coverage']:.3f}) because edges are view-dependent "
+              f"and B's non-edge pixels can be edges for C; `visible` keeps `all`'s coverage "
+              f"({v2['coverage']:.3f}) and removes what C cannot see (precision_dense {v2['precision_dense']:.3f}). "
+              "Bends are harder than straights for every mode: the priors are rotated away from C's view. "
+              f"`visible+future` also uses following frames and reaches coverage {f2['coverage']:.3f} / "
+              f"precision_dense {f2['precision_dense']:.3f}."]
     if keep_picture and out.with_suffix(".json").exists():
         example = tuple(json.loads(out.with_suffix(".json").read_text()).get("example") or ()) or None
     if example is not None:
@@ -236,8 +249,8 @@ def draw_example(town, drive, example, png: Path):
     axes[0].imshow(rgb_c)
     axes[0].set_title(f"C rendered (base {b}, +{s:g} m)")
     axes[0].axis("off")
-    for ax, mode in zip(axes[1:], ("none", "missing", "visible")):
-        pts, n = synthesize_frame(drive, b, lateral_motions([s]), big, TrajectoriesConfig(fill_in=mode), seed=0)[0]
+    for ax, mode in zip(axes[1:], ("none", "missing", "visible+future")):
+        pts, n = synthesize_frame(drive, b, lateral_motions([s]), big, VARIANTS[mode], seed=0)[0]
         syn = pts[:min(n, len(pts))]
         ax.scatter(te[:, 0], te[:, 2], s=0.3, c="0.6", label="true (C)")
         ax.scatter(syn[:, 0], syn[:, 2], s=0.3, c="tab:red", alpha=0.5, label=f"synthesized ({mode})")

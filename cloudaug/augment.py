@@ -3,7 +3,8 @@
 For a base frame B and a relative rigid motion T_BC (default: lateral shift T_x(s)), it
 builds the cloud that the synthetic camera C = T_B · T_BC would see:
 
-1. align preceding frames A into B with T_BA = T_B⁻¹ · T_A;
+1. align preceding frames A into B with T_BA = T_B⁻¹ · T_A (and, with
+   `future_m` > 0, following frames within that path distance: beyond the paper);
 2. fill in: add their points according to the mode
    - ``missing`` (paper): only prior points whose projection falls outside B's image,
    - ``all``: every prior point,
@@ -46,6 +47,15 @@ def reach_distance(T_bc: np.ndarray, cam: Camera, cfg: TrajectoriesConfig) -> fl
     if lateral < 1e-9 and np.allclose(T_bc[:3, :3], np.eye(3)):
         return 0.0
     return cfg.reach_factor * lateral / np.tan(half_hfov(cam)) + cfg.reach_margin_m
+
+
+def select_following(arclen: np.ndarray, b: int, cfg: TrajectoriesConfig) -> np.ndarray:
+    """Frames after b within `future_m` of path length (beyond the paper: in bends they saw
+    what the shifted camera sees and no preceding frame did)."""
+    if cfg.future_m <= 0:
+        return np.zeros(0, dtype=np.int64)
+    cand = np.arange(b + 1, min(len(arclen), b + 1 + cfg.max_prior_frames * cfg.prior_stride), cfg.prior_stride)
+    return cand[arclen[cand] - arclen[b] <= cfg.future_m]
 
 
 def select_priors(arclen: np.ndarray, b: int, reach_m: float, cfg: TrajectoriesConfig) -> np.ndarray:
@@ -122,6 +132,11 @@ def synthesize_frame(drive: Drive, b: int, T_bc: np.ndarray, clouds_cfg: CloudsC
     # Base points first, then each prior's (nearest first): the points motion k uses are
     # then a prefix of one array, since a larger reach only adds farther priors.
     parts, dists = [drive.clouds[b]], [0.0]
+    if mode != "none" and reach.max(initial=0.0) > 0:
+        # following frames serve every motion but the reference itself (reach 0)
+        for a in select_following(drive.arclen, b, traj_cfg):
+            parts.append(_prior_points(drive, b, a, mode, cam))
+            dists.append(1e-9)
     for a in priors:
         parts.append(_prior_points(drive, b, a, mode, cam))
         dists.append(drive.arclen[b] - drive.arclen[a])

@@ -56,6 +56,7 @@ class TrajectoriesConfig:
     # reach back reach_factor * |s| / tan(hfov/2) + reach_margin_m of path (see augment.py)
     reach_factor: float = 1.5
     reach_margin_m: float = 1.0
+    future_m: float = 0.0       # m; also use following frames this far ahead (0 = paper: preceding only)
 
     def offset_list(self) -> list[float]:
         if self.offsets is not None:

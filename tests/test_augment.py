@@ -158,3 +158,19 @@ def test_visible_mode_drops_points_hidden_from_c():
         res[mode] = np.mean(np.abs(z - zt) < 0.05 * zt + 0.05)   # precision against C's true depth
     assert res["visible"] > res["all"], res
     assert res["visible"] > 0.97, res
+
+
+def test_following_frames_fill_in_but_leave_the_reference_alone():
+    T = straight_drive(30)
+    drive = scene_drive(T)
+    b = 20
+    motions = lateral_motions([0.0, 2.0])
+    plain = synthesize_frame(drive, b, motions, FULL, TrajectoriesConfig(fill_in="all"))
+    ahead = synthesize_frame(drive, b, motions, FULL, TrajectoriesConfig(fill_in="all", future_m=3.0))
+    assert plain[0][1] == ahead[0][1]                      # the s = 0 sample is B's own cloud
+    assert ahead[1][1] > plain[1][1]                       # following frames add points at s = 2
+    pts = ahead[1][0]
+    W = transform_points(T[b] @ T_x(2.0), pts.astype(np.float64))
+    on_ground = np.abs(W[:, 1] - H) < 1e-3
+    d_post = np.min([np.abs(np.hypot(W[:, 0] - px, W[:, 2] - pz) - r) for px, pz, r in POSTS], axis=0)
+    assert np.all(on_ground | (d_post < 1e-3))
