@@ -256,7 +256,7 @@ def run_experiment(config_file: str | Path | None = None, profile: str = "fast",
                                         for x in prof.perturbation}
 
     result = {
-        "profile": prof.name, "profile_settings": {k: (list(v) if isinstance(v, tuple) else v)
+        "profile": prof.name, "profile_overrides": overrides, "profile_settings": {k: (list(v) if isinstance(v, tuple) else v)
                                                    for k, v in dataclasses.asdict(prof).items()},
         "configs": table, "perturbation": perturbation,
         "mean_over_towns": {c: {mode: float(np.mean([table[c][t][mode] for t in TOWNS])) for mode in DEPTH_MODES}

@@ -96,7 +96,8 @@ def write_report(result: dict, ex, results_dir: Path, models: dict, rgb_models: 
     s = result["profile_settings"]
     text = f"""# The paper's experiment in the built-in simulator
 
-Made by `{result['command']}` (profile `{result['profile']}`: {s.get('note', '')}),
+Made by `{result['command']}` (profile `{result['profile']}`: {s.get('note', '')};
+overrides from the config file: {json.dumps(result.get('profile_overrides') or {})}),
 cloudaug {result['cloudaug_version']}, seed {result['seed']}, wall time {result['wall_time_s'] / 60:.1f} min
 on {result['machine']}. The numbers in `experiment.json` are the same.
 
