@@ -242,6 +242,19 @@ def parse_override(text: str) -> tuple[str, Any]:
     return k.strip(), yaml.safe_load(v)
 
 
+def read_yaml_mapping(path: Path, what: str = "config file") -> dict:
+    """A YAML file holding a mapping, with one-line errors naming the file."""
+    try:
+        data = yaml.safe_load(Path(path).read_text()) or {}
+    except FileNotFoundError:
+        raise ConfigError(f"{path}: {what} not found") from None
+    except yaml.YAMLError as e:
+        raise ConfigError(f"{path}: not valid YAML ({e})") from None
+    if not isinstance(data, dict):
+        raise ConfigError(f"{path}: expected a mapping at the top level")
+    return data
+
+
 def load_config(path: str | Path | None = None, overrides: list[str] | dict | None = None,
                 values: dict | None = None) -> Config:
     """Paper defaults, then the YAML file (if any), then `overrides` ('key.sub=value'
@@ -249,14 +262,7 @@ def load_config(path: str | Path | None = None, overrides: list[str] | dict | No
     cfg = Config()
     if path is not None:
         path = Path(path)
-        try:
-            data = yaml.safe_load(path.read_text()) or {}
-        except FileNotFoundError:
-            raise ConfigError(f"{path}: config file not found") from None
-        except yaml.YAMLError as e:
-            raise ConfigError(f"{path}: not valid YAML ({e})") from None
-        if not isinstance(data, dict):
-            raise ConfigError(f"{path}: expected a mapping at the top level")
+        data = read_yaml_mapping(path)
         try:
             _apply(cfg, data)
         except ConfigError as e:

@@ -19,10 +19,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-import yaml
 
 from cloudaug import CloudaugError, __version__
-from cloudaug.config import ConfigError, load_config
+from cloudaug.config import ConfigError, load_config, read_yaml_mapping
 
 # name -> the config overrides that make the ablation (paper, Table I)
 CONFIGS: dict[str, dict] = {
@@ -82,12 +81,7 @@ def load_experiment_file(path: str | Path | None) -> tuple[dict, dict]:
     if path is None:
         return {}, {}
     path = Path(path)
-    try:
-        data = yaml.safe_load(path.read_text()) or {}
-    except FileNotFoundError:
-        raise CloudaugError(f"{path}: experiment config not found") from None
-    except yaml.YAMLError as e:
-        raise CloudaugError(f"{path}: not valid YAML ({e})") from None
+    data = read_yaml_mapping(path, "experiment config")
     unknown = set(data) - {"dataset", "experiment"}
     if unknown:
         raise CloudaugError(f"{path}: unknown section(s) {', '.join(sorted(unknown))} (dataset, experiment)")
