@@ -75,6 +75,21 @@ def markdown(rows: list[dict], meta: dict) -> str:
     return head + "\n".join(lines) + "\n"
 
 
+NOTES = """
+Columns: keyframes registered in the largest model and the number of models; mean
+reprojection error; ATE = RMSE of the camera centres after a Sim(3) (Umeyama) alignment to
+the simulator's truth, in metres and in % of the path length; rotation error after the best
+global rotation (mean and max); RPE over consecutive frames; scale error = how far the
+camera-height scale is from the truth; seconds for SIFT features, sequential matching and
+mapping (the second mapper of a drive reuses the first one's features and matches, hence 0).
+Each mapper runs alone here (`fallback` off); `generate` runs the configured mapper and
+falls back to the other when the first fragments or looks broken (docs/poses.md).
+
+Acceptance (issue 4): >= 98 % registered in one model, ATE <= 0.2 % of the path, rotation
+error <= 0.5 deg, scale from camera height within 3 %.
+"""
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--towns", default="town01")
@@ -113,7 +128,7 @@ def main() -> None:
             "<!-- made by benchmarks/bench_poses.py; edit the script, not this table -->\n"
             f"Simulator drives of {args.frames} frames (seed {args.seed}), 640x192, on {os.cpu_count()} CPU cores "
             f"(load average at the end {os.getloadavg()[0]:.1f}), pycolmap {pycolmap.__version__}.\n\n"
-            + markdown(rows, meta))
+            + markdown(rows, meta) + NOTES)
 
 
 if __name__ == "__main__":

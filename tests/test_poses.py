@@ -16,7 +16,7 @@ from cloudaug.poses import (align_sim3, apply_sim3, estimate_poses, interpolate_
                             scale_from_camera_height, scale_from_speed, trajectory_metrics, umeyama)
 from cloudaug.poses.keyframes import select_keyframes
 from cloudaug.poses.pipeline import rotation_jumps
-from cloudaug.poses.scale import camera_heights
+from cloudaug.poses.scale import camera_heights, scale_drift
 
 
 def drive(n=60, step=0.8, turn=0.02, height=1.5):
@@ -150,6 +150,19 @@ def test_scale_from_camera_height():
     assert info["scale_method"] == "camera_height" and info["height_cameras_used"] >= 30
     h = camera_heights(T, P)
     assert np.nanmedian(h) == pytest.approx(1.5, rel=0.01)
+
+
+def test_scale_drift_detects_a_shrunk_part_of_the_drive():
+    T = drive(n=60)
+    P = road_points(T)
+    assert scale_drift(T, P) < 0.1
+    # the first half of the model shrunk to a third (forward-motion collapse): its cameras
+    # sit at a third of the height above the road seen from the unchanged second half
+    T_bad = T.copy()
+    c0 = T[30, :3, 3]
+    T_bad[:30, :3, 3] = c0 + (T[:30, :3, 3] - c0) / 3.0
+    T_bad[:30, 1, 3] = -0.5
+    assert scale_drift(T_bad, P) > 0.25
 
 
 def test_scale_from_camera_height_with_pitch():

@@ -5,6 +5,7 @@ run the 300-frame drives of both towns with both mappers (the issue's acceptance
 """
 from __future__ import annotations
 
+import json
 import time
 
 import numpy as np
@@ -43,6 +44,7 @@ def check_result(res, F, ate_pct, rot_deg, scale_pct):
     assert q["rot_err_deg"] <= rot_deg, q["gt"]
     assert abs(q["scale_error_pct"]) <= scale_pct, q["gt"]
     assert q["mean_reproj_error_px"] < 1.0
+    json.dumps(q)                            # goes into the dataset's metadata as is
 
 
 def test_short_drive_end_to_end_and_resume(short_drive, tmp_path):

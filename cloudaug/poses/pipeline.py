@@ -26,7 +26,8 @@ from cloudaug.poses import colmap
 from cloudaug.poses.interp import interpolate_poses
 from cloudaug.poses.keyframes import select_keyframes
 from cloudaug.poses.metrics import trajectory_metrics
-from cloudaug.poses.scale import SCALE_METHODS, scale_from_camera_height, scale_from_speed, scale_poses
+from cloudaug.poses.scale import (SCALE_METHODS, scale_drift, scale_from_camera_height, scale_from_speed,
+                                  scale_poses)
 
 log = logging.getLogger(__name__)
 
@@ -160,8 +161,15 @@ def model_checks(rec, db_path: Path, name_to_frame: dict[str, int], times: np.nd
     T = np.stack([poses[i] for i in idx]) if len(idx) else np.zeros((0, 4, 4))
     tv = colmap.two_view_consistency(rec, db_path, name_to_frame)
     rj = [int(idx[j]) for j in rotation_jumps(T)] if len(idx) else []
+    # Scale drift: the camera rides at one height above the road, so the road-plane height
+    # in model units must stay put along the drive. A model that collapsed on forward motion
+    # (the straight part shrunk to a third, say) shows it plainly, reprojection error hardly.
+    drift = scale_drift(T, colmap.model_points(rec)) if len(idx) >= 5 else None
     tj = [int(idx[j]) for j in translation_jumps(T, times[idx])] if len(idx) else []
     problems = []
+    if drift is not None and drift > 0.25:
+        problems.append(f"the scale drifts along the drive: the camera height above the road varies by "
+                        f"{100 * drift:.0f} % (10th to 90th percentile)")
     if rj:
         problems.append(f"abrupt rotation at frames {rj[:10]}")
     if tj:
@@ -172,7 +180,8 @@ def model_checks(rec, db_path: Path, name_to_frame: dict[str, int], times: np.nd
         problems.append(f"the model's relative rotations disagree with the two-view geometries (median "
                         f"{tv['median_deg']:.2f} deg, {100 * tv['bad_ratio']:.0f} % of pairs > 3 deg, "
                         f"frames {tv['bad_frames'][:10]})")
-    return {"rotation_jumps": rj, "translation_jumps": tj, "two_view": tv, "problems": problems}
+    return {"rotation_jumps": rj, "translation_jumps": tj, "two_view": tv, "height_drift": drift,
+            "problems": problems}
 
 
 # ----------------------------------------------------------------------------- cache
@@ -450,6 +459,7 @@ def estimate_poses(sequence, cfg: PosesConfig | None = None, work_dir: Path | st
         "translation_jumps": checks["translation_jumps"],
         "two_view_rot_median_deg": checks["two_view"]["median_deg"],
         "two_view_rot_bad_ratio": checks["two_view"]["bad_ratio"],
+        "height_drift": checks.get("height_drift"),
         "warnings": warnings,
         "timings": timings,
     }

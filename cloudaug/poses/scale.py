@@ -95,6 +95,18 @@ def camera_heights(T_wc: np.ndarray, points_world: np.ndarray, num_cameras: int 
     return out
 
 
+def scale_drift(T_wc: np.ndarray, points_world: np.ndarray, num_cameras: int = 20) -> float | None:
+    """Spread of the camera height above the road along the drive: (p90 - p10) / median.
+
+    The height is constant on a real drive, so a large spread means the model's scale
+    drifts (None when the road was found below fewer than 5 cameras)."""
+    h = camera_heights(T_wc, points_world, num_cameras=num_cameras)
+    h = h[np.isfinite(h)]
+    if len(h) < 5:
+        return None
+    return float((np.percentile(h, 90) - np.percentile(h, 10)) / np.median(h))
+
+
 def scale_from_camera_height(T_wc: np.ndarray, points_world: np.ndarray, camera_height_m: float,
                              seed: int = 0) -> tuple[float, dict]:
     """Factor that makes the median camera height above the road equal camera_height_m."""
