@@ -93,7 +93,7 @@ class PosesConfig:
     intrinsics: str = "auto"    # auto | fixed | refine (auto: refine only without intrinsics.json)
     keyframe_min_flow_px: float = 2.0  # new keyframe once the median image motion exceeds this (0 = all)
     keyframe_max_gap: int = 10  # ... or after this many frames
-    match_overlap: int = 8      # sequential matching: pair each frame with the next N
+    match_overlap: int = 10     # sequential matching: pair each frame with the next N
     quadratic_overlap: bool = False  # also pair i + 2^k (off: alone it bent the trajectory at turns)
     max_features: int = 4096    # SIFT features per frame
     min_registered_ratio: float = 0.95  # fewer keyframes in the largest model -> error

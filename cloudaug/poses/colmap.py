@@ -35,6 +35,9 @@ def _pycolmap():
     return pycolmap
 
 
+PIXEL_OFFSET = 0.5   # COLMAP pixel coordinates minus OpenCV pixel coordinates
+
+
 def image_name(i: int) -> str:
     return f"{i:06d}.png"
 
@@ -58,12 +61,14 @@ def extract_features(db_path: Path, image_dir: Path, names: list[str], camera: C
                      max_features: int = 4096, num_threads: int = -1) -> None:
     pc = _pycolmap()
     ro = pc.ImageReaderOptions()
+    # COLMAP puts the centre of the top-left pixel at (0.5, 0.5), OpenCV (our K) at (0, 0).
+    cx, cy = camera.cx + PIXEL_OFFSET, camera.cy + PIXEL_OFFSET
     if refine_intrinsics:
         ro.camera_model = "SIMPLE_RADIAL"
-        ro.camera_params = f"{0.5 * (camera.fx + camera.fy)!r},{camera.cx!r},{camera.cy!r},0"
+        ro.camera_params = f"{0.5 * (camera.fx + camera.fy)!r},{cx!r},{cy!r},0"
     else:
         ro.camera_model = "PINHOLE"
-        ro.camera_params = f"{camera.fx!r},{camera.fy!r},{camera.cx!r},{camera.cy!r}"
+        ro.camera_params = f"{camera.fx!r},{camera.fy!r},{cx!r},{cy!r}"
     eo = pc.FeatureExtractionOptions()
     eo.num_threads = num_threads
     eo.use_gpu = False
@@ -204,8 +209,15 @@ def model_points(rec, min_track: int = 3, max_error_px: float = 2.0) -> np.ndarr
 
 
 def model_camera(rec) -> dict:
+    """The model's camera, with the principal point back in OpenCV pixel coordinates."""
     cam = next(iter(rec.cameras.values()))
-    return {"model": str(cam.model).split(".")[-1], "params": [float(v) for v in cam.params]}
+    model = str(cam.model).split(".")[-1]
+    params = [float(v) for v in cam.params]
+    pp = {"PINHOLE": (2, 3), "SIMPLE_RADIAL": (1, 2), "SIMPLE_PINHOLE": (1, 2)}.get(model)
+    if pp:
+        for k in pp:
+            params[k] -= PIXEL_OFFSET
+    return {"model": model, "params": params, "principal_point": "opencv"}
 
 
 def two_view_consistency(rec, db_path: Path, name_to_frame: dict[str, int], max_gap: int = 10,

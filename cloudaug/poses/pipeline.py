@@ -32,7 +32,7 @@ from cloudaug.poses.scale import (SCALE_METHODS, scale_drift, scale_from_camera_
 log = logging.getLogger(__name__)
 
 MAPPERS = ("incremental", "global")
-CACHE_VERSION = 1
+CACHE_VERSION = 2
 
 
 @dataclass
