@@ -104,6 +104,9 @@ def main(argv=None) -> int:
         res = {"frames": n, "held_out_frames": int(hold.sum()), "train": tr.info,
                "predict_ms_per_frame_batch": round(1e3 * pred_s / n, 1), "predict_ms_single": round(1e3 * one, 1),
                "wall_s_total": round(time.perf_counter() - t0, 1)}
+        from cloudaug.depth import scale_check
+        res["scale_check"] = {"predicted": scale_check(pred, T_wc, seq.camera, "camera_height"),
+                              "true_depth": scale_check(gt, T_wc, seq.camera, "camera_height")}
         for name, sel in (("train_frames", ~hold), ("held_out_frames", hold)):
             if sel.any():
                 res[name] = {f"within_{m}m": depth_metrics(pred[sel], gt[sel], max_depth=float(m)) for m in (20, 80)}

@@ -20,7 +20,7 @@ from cloudaug.depth.sources import (median_scale_camera_height, median_scale_sfm
 from cloudaug.depth.train import PROFILES, DepthModel, Profile, get_profile, train_depth
 
 __all__ = ["estimate_depth", "DepthResult", "DepthModel", "depth_metrics", "read_depth_folder",
-           "read_depth_file", "train_depth", "PROFILES", "Profile", "get_profile", "MIN_FRAMES"]
+           "read_depth_file", "train_depth", "PROFILES", "Profile", "get_profile", "MIN_FRAMES", "scale_check"]
 
 MIN_FRAMES = 3
 
