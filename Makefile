@@ -5,7 +5,7 @@ PIP := $(VENV)/bin/pip
 STAMP := $(VENV)/.cloudaug-installed
 DEMO_OUT ?= demo_out
 
-.PHONY: setup demo test test-slow bench clean
+.PHONY: setup demo demo-full test test-slow bench experiment clean
 
 setup: $(STAMP)
 
@@ -21,12 +21,25 @@ $(STAMP): pyproject.toml
 	$(PIP) install -q -e '.[test]'
 	@touch $(STAMP)
 
+# The sample drive with its recorded poses and depth (gt/): seconds, deterministic.
 demo: setup
 	rm -rf $(DEMO_OUT)
+	mkdir -p $(DEMO_OUT)
 	$(VENV)/bin/cloudaug generate datasets/sample --out $(DEMO_OUT)/sample.zarr --poses datasets/sample/gt/poses.txt --depth datasets/sample/gt/depth
 	$(VENV)/bin/cloudaug inspect $(DEMO_OUT)/sample.zarr
 	$(VENV)/bin/cloudaug show $(DEMO_OUT)/sample.zarr --out $(DEMO_OUT)/sample.png
 	@echo "demo: dataset in $(DEMO_OUT)/sample.zarr, figure in $(DEMO_OUT)/sample.png"
+
+# The whole pipeline on the sample: pycolmap poses and a depth network trained on the 50 frames
+# (fast profile; several minutes on 2 cores).
+demo-full: setup
+	rm -rf $(DEMO_OUT)/sample-full.zarr $(DEMO_OUT)/sample-full.zarr.work
+	mkdir -p $(DEMO_OUT)
+	$(VENV)/bin/cloudaug generate datasets/sample --out $(DEMO_OUT)/sample-full.zarr --set depth.profile=fast
+	$(VENV)/bin/cloudaug inspect $(DEMO_OUT)/sample-full.zarr
+
+experiment: setup
+	$(VENV)/bin/cloudaug experiment --config datasets/paper.yaml --profile fast
 
 test: setup
 	$(PY) -m pytest -m "not slow" -q
