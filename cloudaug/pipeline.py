@@ -59,10 +59,12 @@ def _depth_stage(seq: Sequence, T_wc: np.ndarray, points_world, cfg: Config, wor
     if res.model_path is not None:
         quality["model_path"] = str(res.model_path)   # the network closed-loop inference uses
     gt_dir = Path(seq.source if seq.source.is_dir() else seq.source.parent) / "gt" / "depth"
-    if gt_dir.is_dir() and str(cfg.depth.source) != str(gt_dir):
+    is_gt = cfg.depth.source != "selfsup" and Path(cfg.depth.source).resolve() == gt_dir.resolve()
+    if gt_dir.is_dir() and not is_gt:
         from cloudaug.io.depthfiles import read_depth_folder
         gt = read_depth_folder(gt_dir, len(seq), res.depth.shape[1:], seq.frame_indices)
         quality["vs_gt"] = depth_metrics(res.depth, gt, max_depth=cfg.clouds.max_depth)
+        quality["vs_gt_80m"] = depth_metrics(res.depth, gt, max_depth=80.0)
         quality.update({k: v for k, v in quality["vs_gt"].items() if isinstance(v, (int, float))})
     return res.depth, quality
 

@@ -1,4 +1,5 @@
 """`cloudaug generate` end to end on an analytic drive (pose file + depth folder)."""
+import json
 import subprocess
 import sys
 
@@ -172,3 +173,20 @@ def test_bad_input_gets_one_clear_line(drive, tmp_path, case, match):
     assert re.search(match, lines[0]), lines[0]
     assert "Traceback" not in p.stderr
     assert not (tmp_path / "o.zarr").exists()
+
+
+def test_quality_report_measures_depth_against_gt(drive, tmp_path):
+    """A depth folder 10 % too far: the report's AbsRel against gt/depth is 0.1 (analytic)."""
+    from cloudaug.io.depthfiles import read_depth
+    root, _ = drive
+    far = tmp_path / "far_depth"
+    far.mkdir()
+    for f in sorted((root / "gt" / "depth").iterdir()):
+        write_depth(far / (f.stem + ".npy"), read_depth(f) * 1.1)
+    args = ["generate", str(root), "--out", str(tmp_path / "d.zarr"), "--poses", str(root / "gt" / "poses.txt"),
+            "--depth", str(far), *ARGS]
+    assert CliRunner().invoke(main, args, catch_exceptions=False).exit_code == 0
+    res = CliRunner().invoke(main, ["inspect", str(tmp_path / "d.zarr"), "--json"])
+    q = json.loads(res.output)["quality"]["depth"]
+    assert 0.09 < q["absrel"] <= 0.1001 and q["a1"] == pytest.approx(1.0)
+    assert q["vs_gt_80m"]["absrel"] == pytest.approx(0.1, abs=2e-3)
