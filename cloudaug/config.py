@@ -117,7 +117,7 @@ class DepthConfig:
 class OutputConfig:
     format: str = "zarr"        # zarr | hdf5
     samples_per_shard: int = 256
-    compression: str = "zstd"
+    compression: str = "blosc"   # zarr: blosc lz4 + shuffle (fastest reads, bench_loader.py); hdf5: lzf
     val_fraction: float = 0.1
     test_fraction: float = 0.1
     split_by: str = "frames"    # frames: contiguous frame ranges per sequence | sequence: whole sequences
