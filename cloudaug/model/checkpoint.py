@@ -8,7 +8,6 @@ baselines. Loading a file of another kind fails with a one-line CloudaugError.
 from __future__ import annotations
 
 import os
-import pickle
 from pathlib import Path
 from typing import Any
 
@@ -41,7 +40,7 @@ def load_checkpoint(path: str | Path, kind: str | tuple[str, ...] | None = None)
         raise CloudaugError(f"{path}: no such model checkpoint")
     try:
         ckpt = torch.load(path, map_location="cpu", weights_only=True)
-    except (pickle.UnpicklingError, RuntimeError, EOFError, ValueError, AttributeError, TypeError) as e:
+    except Exception as e:  # a foreign or corrupt file: torch raises UnpicklingError, RuntimeError, EOFError, ...
         first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
         raise CloudaugError(f"{path}: not a cloudaug model checkpoint (cannot be read safely: {first[:160]})") from None
     found = ckpt.get("kind") if isinstance(ckpt, dict) else None
