@@ -31,8 +31,8 @@ from cloudaug.shards import write_dataset
 from cloudaug.shards.synthetic import synthetic_content
 
 
-DEFAULTS = ["zarr:zstd", "hdf5:gzip"]      # what `generate` writes unless told otherwise
-EXTRAS = ["zarr:blosc", "hdf5:none"]        # the fast-read choices
+DEFAULTS = ["zarr:blosc", "hdf5:lzf"]      # what `generate` writes unless told otherwise
+EXTRAS = ["zarr:zstd", "hdf5:gzip", "hdf5:none"]   # the other choices
 
 
 class RawMemmapDataset(Dataset):
