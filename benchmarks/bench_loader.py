@@ -26,7 +26,7 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader, Dataset, RandomSampler, SequentialSampler
 
-from cloudaug.data import SCALAR_FIELDS, ChunkShuffleSampler, CloudDataset
+from cloudaug.data import SCALAR_FIELDS, ChunkShuffleSampler, CloudDataset, make_item
 from cloudaug.shards import write_dataset
 from cloudaug.shards.synthetic import synthetic_content
 
@@ -57,15 +57,7 @@ class RawMemmapDataset(Dataset):
         return len(self.indices)
 
     def _item(self, j, pts):
-        s = self._scalars
-        return {"points": torch.from_numpy(pts),
-                "dx": torch.tensor(float(s["dx"][j]), dtype=torch.float32),
-                "steer": torch.tensor(float(s["steer"][j]), dtype=torch.float32),
-                "offset": torch.tensor(float(s["offset"][j]), dtype=torch.float32),
-                "n_valid": torch.tensor(int(s["n_valid"][j])),
-                "frame": torch.tensor(int(s["frame"][j])),
-                "sequence": torch.tensor(int(s["sequence"][j])),
-                "index": torch.tensor(int(j))}
+        return make_item(self._scalars, j, pts)
 
     def __getitem__(self, i):
         j = int(self.indices[i])

@@ -20,7 +20,6 @@ import sys
 import time
 from pathlib import Path
 
-import numpy as np
 
 
 def record(drives: Path, town: str, frames: int, seed: int) -> Path:

@@ -28,6 +28,20 @@ from cloudaug.shards.schema import FORMAT_NAME, SCHEMA_VERSION, SPLIT_NAMES
 SCALAR_FIELDS = ("dx", "steer", "offset", "n_valid", "frame", "sequence")
 
 
+def make_item(scalars: dict[str, np.ndarray], j: int, pts: np.ndarray) -> dict:
+    """One sample as CloudDataset returns it: its points and scalar fields as tensors."""
+    import torch
+
+    return {"points": torch.from_numpy(pts),
+            "dx": torch.tensor(float(scalars["dx"][j]), dtype=torch.float32),
+            "steer": torch.tensor(float(scalars["steer"][j]), dtype=torch.float32),
+            "offset": torch.tensor(float(scalars["offset"][j]), dtype=torch.float32),
+            "n_valid": torch.tensor(int(scalars["n_valid"][j])),
+            "frame": torch.tensor(int(scalars["frame"][j])),
+            "sequence": torch.tensor(int(scalars["sequence"][j])),
+            "index": torch.tensor(int(j))}
+
+
 class DatasetReader:
     """Numpy reader of one cloudaug dataset (either format; format autodetected).
 
@@ -238,15 +252,7 @@ class CloudDataset(_TorchDataset):
         return len(self.indices)
 
     def _item(self, j: int, pts: np.ndarray) -> dict:
-        s = self._scalars
-        item = {"points": torch.from_numpy(pts),
-                "dx": torch.tensor(float(s["dx"][j]), dtype=torch.float32),
-                "steer": torch.tensor(float(s["steer"][j]), dtype=torch.float32),
-                "offset": torch.tensor(float(s["offset"][j]), dtype=torch.float32),
-                "n_valid": torch.tensor(int(s["n_valid"][j])),
-                "frame": torch.tensor(int(s["frame"][j])),
-                "sequence": torch.tensor(int(s["sequence"][j])),
-                "index": torch.tensor(int(j))}
+        item = make_item(self._scalars, j, pts)
         return self.transform(item) if self.transform is not None else item
 
     def __getitem__(self, i: int) -> dict:

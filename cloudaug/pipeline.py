@@ -173,7 +173,7 @@ def prepare_drive(item: tuple[int, str, str, str, bool], cfg: Config) -> Prepare
         work.mkdir(parents=True, exist_ok=True)
         T_wc, points_world, q_poses = _poses_stage(seq, cfg, work, progress)
         depth, q_depth = _depth_stage(seq, T_wc, points_world, cfg, work, progress)
-        clouds = edge_clouds(seq, depth, cfg, progress=False)
+        clouds = edge_clouds(seq, depth, cfg, progress)
     except CloudaugError as e:
         return Failure(name, path, str(e))
     targets = lookahead_targets(T_wc, cfg.labels.lookahead_m)

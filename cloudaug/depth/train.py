@@ -269,7 +269,6 @@ def train_depth(images: np.ndarray, T_wc: np.ndarray, camera: Camera, profile: P
             srcs[t, 1] = srcs[t, 0]
 
     cam_t = camera.scaled(p.width, p.height)
-    K = torch.tensor(cam_t.K, dtype=torch.float32)
     fp = fingerprint(images, T_wc, cam_t.K, p, seed, usable)
     model_path = work_dir / f"{prefix}_model.pt"
     ckpt_path = work_dir / f"{prefix}_ckpt.pt"

@@ -28,6 +28,7 @@ from cloudaug import CloudaugError, __version__
 from cloudaug.config import LabelsConfig
 from cloudaug.model.checkpoint import FORMAT_VERSION, RGBCNN_KIND, load_checkpoint, save_checkpoint
 from cloudaug.model.steerer import as_uint8_rgb
+from cloudaug.model.train import override_schedule
 
 
 @dataclass
@@ -163,12 +164,7 @@ def train_rgb_baseline(drive_dirs: str | Path | Sequence[str | Path], out: str |
         raise CloudaugError(f"unknown baseline profile {profile!r} (choose from {', '.join(RGB_PROFILES)})")
     mcfg, tcfg = (copy.deepcopy(c) for c in RGB_PROFILES[profile])
     tcfg.seed = int(seed)
-    if epochs is not None:
-        tcfg.epochs = int(epochs)
-    if batch_size is not None:
-        tcfg.batch_size = int(batch_size)
-    if lr is not None:
-        tcfg.lr = float(lr)
+    override_schedule(tcfg, epochs, batch_size, lr)
     mcfg.out_scale = float(max_steer_rad if max_steer_rad is not None else LabelsConfig().max_steer_rad)
     drives = [Path(drive_dirs)] if isinstance(drive_dirs, (str, Path)) else [Path(d) for d in drive_dirs]
     if not drives:

@@ -14,7 +14,7 @@ much faster (see benchmarks/bench_model.py and docs/model.md).
 from __future__ import annotations
 
 import dataclasses
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import torch
 from torch import nn

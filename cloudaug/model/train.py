@@ -217,6 +217,16 @@ def _resolve_meta(meta: dict | None) -> tuple[dict, CloudsConfig, LabelsConfig]:
     return meta, cfg.clouds, cfg.labels
 
 
+def override_schedule(tcfg, epochs: int | None, batch_size: int | None, lr: float | None) -> None:
+    """Set the epochs, batch size and learning rate of a training config where given."""
+    if epochs is not None:
+        tcfg.epochs = int(epochs)
+    if batch_size is not None:
+        tcfg.batch_size = int(batch_size)
+    if lr is not None:
+        tcfg.lr = float(lr)
+
+
 def train_pointnet(
     dataset: str | Path | Dataset,
     out: str | Path,
@@ -247,12 +257,7 @@ def train_pointnet(
     prof = get_profile(profile)
     mcfg = dataclasses.replace(prof.model, **(model_overrides or {}))
     tcfg = dataclasses.replace(prof.train, seed=int(seed), **(train_overrides or {}))
-    if epochs is not None:
-        tcfg.epochs = int(epochs)
-    if batch_size is not None:
-        tcfg.batch_size = int(batch_size)
-    if lr is not None:
-        tcfg.lr = float(lr)
+    override_schedule(tcfg, epochs, batch_size, lr)
     if tcfg.epochs < 1 or tcfg.batch_size < 1 or tcfg.lr <= 0:
         raise CloudaugError("epochs and batch size must be >= 1 and the learning rate > 0")
 

@@ -82,7 +82,7 @@ class Renderer:
 
     def _shade(self, T_wc, t, prim, rays):
         """Colour (N, 3) float32 of every ray; sky where t is inf."""
-        H, W = self.camera.height, self.camera.width
+        W = self.camera.width
         col = np.repeat(self._sky, W, axis=0)                      # (H*W, 3)
         hit = np.flatnonzero(np.isfinite(t))
         if len(hit) == 0:

@@ -362,7 +362,6 @@ class Town:
         for k, r in enumerate(self.roads):
             P = r.centre
             N = len(P)
-            seg = np.linalg.norm(np.diff(np.vstack([P, P[:1]]) if r.closed else P, axis=0), axis=1)
             for (i0, i1) in r.straight_runs():
                 idx = np.arange(i0, i1) % N
                 if len(idx) < 8:
