@@ -19,6 +19,8 @@ $(STAMP): pyproject.toml
 	@# the CPU torch build lies on disk; any other torch request may pull a multi-GB CUDA build
 	@$(PY) -c "import torch" 2>/dev/null || $(PIP) install -q torch==2.13.0
 	$(PIP) install -q -e '.[test]'
+	@# optional: builds from source; without it lzf chunks are decoded by h5py's slower build
+	@$(PIP) install -q 'python-lzf>=0.2.4' 2>/dev/null || echo "note: python-lzf did not build; HDF5 lzf reads use h5py's decoder"
 	@touch $(STAMP)
 
 # The sample drive with its recorded poses and depth (gt/): seconds, deterministic.

@@ -3,6 +3,7 @@
 arrays, read in the same run through the same DataLoader path.
 
     python benchmarks/bench_loader.py [--samples 768] [--points 4096] [--repeats 5]
+                                      [--points-from DATASET]
 
 Prints one JSON object: samples/s (median over --repeats timed epochs after a warm-up
 epoch) for every (format, order, workers) case, the ratio to raw per case, MB/s, and
@@ -10,6 +11,10 @@ epoch) for every (format, order, workers) case, the ratio to raw per case, MB/s,
 shuffle, `cloudaug.data.ChunkShuffleSampler`). Fully random order (RandomSampler) is
 reported too, with its own `min_ratio_vs_raw_random`: each random sample decodes a whole
 chunk, so it is the worst case for any chunked, compressed format.
+
+The clouds are synthetic (uniform in the frustum) unless --points-from names a cloudaug
+dataset whose clouds are used instead (tiled to --samples): real clouds compress
+differently (Zarr blosc stores synthetic ones raw, real ones at ~0.8).
 """
 from __future__ import annotations
 
@@ -26,13 +31,13 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader, Dataset, RandomSampler, SequentialSampler
 
-from cloudaug.data import SCALAR_FIELDS, ChunkShuffleSampler, CloudDataset, make_item
+from cloudaug.data import SCALAR_FIELDS, ChunkShuffleSampler, CloudDataset, make_item, open_dataset
 from cloudaug.shards import write_dataset
 from cloudaug.shards.synthetic import synthetic_content
 
 
-DEFAULTS = ["zarr:blosc", "hdf5:lzf"]      # what `generate` writes unless told otherwise
-EXTRAS = ["zarr:zstd", "hdf5:gzip", "hdf5:none"]   # the other choices
+DEFAULTS = ["zarr:blosc", "hdf5:none"]     # compression "auto": what `generate` writes unless told otherwise
+EXTRAS = ["zarr:zstd", "hdf5:lzf", "hdf5:gzip"]    # the other choices
 
 
 class RawMemmapDataset(Dataset):
@@ -69,12 +74,16 @@ class RawMemmapDataset(Dataset):
         return [self._item(int(j), pts[b]) for b, j in enumerate(js)]
 
 
-def make_data(root: Path, samples: int, points: int, seed: int, variants: list[str]) -> dict:
+def make_data(root: Path, samples: int, points: int, seed: int, variants: list[str],
+              points_from: Path | None = None) -> dict:
     frames = -(-samples // 3)
     c = synthetic_content(num_frames=frames, offsets=(-1.0, 0.0, 1.0), num_points=points, seed=seed)
     for k in list(c.arrays):
         if k.startswith("samples/"):
             c.arrays[k] = c.arrays[k][:samples]
+    if points_from is not None:
+        with open_dataset(points_from) as src:
+            c.arrays["samples/points"] = src.points_batch(np.arange(samples) % len(src))
     for s in ("train", "val", "test"):                 # read everything: one "split" of all samples
         c.arrays[f"splits/{s}"] = np.arange(samples) if s == "train" else np.zeros(0, np.int64)
     paths = {}
@@ -127,6 +136,8 @@ def main() -> None:
     ap.add_argument("--workers", default="0,2")
     ap.add_argument("--orders", default="sequential,shuffled,random")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--points-from", type=Path, default=None,
+                    help="take the clouds from this cloudaug dataset (e.g. make demo's demo_out/sample.zarr)")
     ap.add_argument("--variants", default=",".join(DEFAULTS + EXTRAS),
                     help="format:compression list; the first of each format is its default")
     args = ap.parse_args()
@@ -135,7 +146,10 @@ def main() -> None:
     workers = [int(w) for w in args.workers.split(",")]
     orders = args.orders.split(",")
     with tempfile.TemporaryDirectory(prefix="cloudaug-bench-") as tmp:
-        paths = make_data(Path(tmp), args.samples, args.points, args.seed, variants)
+        if args.points_from is not None:
+            with open_dataset(args.points_from) as src:
+                args.points = src.num_points
+        paths = make_data(Path(tmp), args.samples, args.points, args.seed, variants, args.points_from)
         sources = {v: CloudDataset(paths[v], split="train") for v in variants}
         chunk_rows = sources[variants[0]].chunk_rows
         sources["raw"] = RawMemmapDataset(paths["raw"], np.arange(args.samples), chunk_rows)
@@ -183,6 +197,7 @@ def main() -> None:
         out = {
             "benchmark": "loader",
             "samples": args.samples, "points": args.points, "batch_size": args.batch_size,
+            "clouds": str(args.points_from) if args.points_from else "synthetic",
             "repeats": args.repeats, "statistic": "median",
             "chunk_samples": chunk_rows,
             "storage": with_meta,

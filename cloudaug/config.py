@@ -117,7 +117,7 @@ class DepthConfig:
 class OutputConfig:
     format: str = "zarr"        # zarr | hdf5
     samples_per_shard: int = 256
-    compression: str = "blosc"   # zarr: blosc lz4 + shuffle (fastest reads, bench_loader.py); hdf5: lzf
+    compression: str = "auto"   # fastest reads (bench_loader.py): zarr blosc lz4 + shuffle, hdf5 none
     val_fraction: float = 0.1
     test_fraction: float = 0.1
     split_by: str = "frames"    # frames: contiguous frame ranges per sequence | sequence: whole sequences

@@ -86,13 +86,23 @@ def test_zarr_fast_chunk_path_matches_zarr_python(tmp_path, content, compression
 
 
 @pytest.mark.parametrize("fmt,compression,effective", [
-    ("hdf5", None, "gzip"), ("hdf5", "zstd", "gzip"), ("hdf5", "blosc", "lzf"), ("hdf5", "lzf", "lzf"),
-    ("hdf5", "none", "none"), ("zarr", None, "zstd"), ("zarr", "blosc", "blosc")])
+    ("hdf5", None, "none"), ("hdf5", "auto", "none"), ("hdf5", "zstd", "gzip"), ("hdf5", "blosc", "lzf"),
+    ("hdf5", "lzf", "lzf"), ("hdf5", "none", "none"), ("zarr", None, "blosc"), ("zarr", "auto", "blosc"),
+    ("zarr", "zstd", "zstd"), ("zarr", "none", "none")])
 def test_compression_names(tmp_path, content, fmt, compression, effective):
+    import h5py
     p = write_dataset(tmp_path / f"d{_ext(fmt)}", content, format=fmt, compression=compression)
     arrays, attrs = _read_all(p)
     assert attrs["storage"]["compression"] == effective
     assert np.array_equal(arrays["samples/points"], content.arrays["samples/points"])
+    if fmt == "hdf5":                       # the filter really in the file
+        with h5py.File(p, "r") as f:
+            ds = f["samples/points"]
+            assert (ds.compression or "none") == effective and ds.shuffle == (effective != "none")
+    else:
+        inner = json.loads((p / "samples" / "points" / "zarr.json").read_text())["codecs"][0]
+        names = [c["name"] for c in inner["configuration"]["codecs"]][1:]
+        assert names == ([] if effective == "none" else [effective])
 
 
 def test_bad_compression_and_format(tmp_path, content):
@@ -307,5 +317,50 @@ def test_hdf5_chunk_reads_match_h5py(tmp_path, content, compression):
     b = HDF5Backend(p)
     for k in range(-(-content.num_samples // 8)):
         assert np.array_equal(b.read_chunk("samples/points", k), b.read_chunk("samples/points", k, reference=True))
-    assert (b._direct["/samples/points"] is not None) == (compression == "none")
+    assert b._pipelines["/samples/points"] is not None     # the direct path was taken
     b.close()
+
+
+@pytest.mark.parametrize("compression,lzf_decoder", [("gzip", None), ("lzf", "python-lzf"), ("lzf", "h5py")])
+@pytest.mark.parametrize("fletcher32", [True, False])
+def test_hdf5_direct_decode_of_stock_h5py_chunks(tmp_path, monkeypatch, compression, lzf_decoder, fletcher32):
+    """Chunks h5py wrote with shuffle + a compressor: random bits (lzf, an optional filter,
+    gives up and HDF5 marks it skipped), zeros (compress to almost nothing) and a ramp."""
+    import h5py
+
+    from cloudaug.shards import reader
+    if lzf_decoder:
+        decoder = reader._python_lzf() if lzf_decoder == "python-lzf" else reader._h5py_lzf()
+        if decoder is None:
+            pytest.skip(f"{lzf_decoder} not available")
+        monkeypatch.setattr(reader, "_LZF", [decoder])
+    rng = np.random.default_rng(0)
+    data = np.concatenate([rng.integers(0, 2 ** 32, (8, 64, 3), dtype=np.uint32).view(np.float32),
+                           np.zeros((8, 64, 3), np.float32),
+                           np.arange(8 * 64 * 3, dtype=np.float32).reshape(8, 64, 3),
+                           np.ones((3, 64, 3), np.float32)])     # a partial last chunk
+    p = tmp_path / "x.h5"
+    with h5py.File(p, "w") as f:
+        f.create_dataset("a", data=data, chunks=(8, 64, 3), compression=compression, shuffle=True,
+                         fletcher32=fletcher32)
+    b = reader.HDF5Backend(p)
+    masks = [b.f["a"].id.read_direct_chunk((k * 8, 0, 0))[0] for k in range(4)]
+    assert masks[1] == 0 and (masks[0] != 0) == (compression == "lzf")   # lzf gives up on noise
+    got = np.concatenate([b.read_chunk("a", k) for k in range(4)])
+    assert got.view(np.uint32).tobytes() == data.view(np.uint32).tobytes()
+    assert b._pipelines["/a"] is not None
+    b.close()
+
+
+def test_hdf5_direct_decode_rejects_a_damaged_lzf_chunk(tmp_path):
+    import h5py
+
+    from cloudaug.shards.reader import _decode_chunk
+    data = np.zeros((8, 64, 3), np.float32)
+    with h5py.File(tmp_path / "x.h5", "w") as f:
+        f.create_dataset("a", data=data, chunks=data.shape, compression="lzf", shuffle=True)
+    with h5py.File(tmp_path / "x.h5", "r") as f:
+        mask, raw = f["a"].id.read_direct_chunk((0, 0, 0))
+        pipeline = tuple(f["a"].id.get_create_plist().get_filter(i)[0] for i in range(2))
+    with pytest.raises(OSError, match="does not decode"):
+        _decode_chunk(raw[: len(raw) // 2], mask, pipeline, data.dtype, data.shape)

@@ -232,6 +232,8 @@ class HDF5Backend:
             if "truncated" in msg:
                 raise CloudaugError(f"{self.path}: HDF5 file is truncated ({msg})") from None
             raise CloudaugError(f"{self.path}: cannot open as HDF5 ({msg})") from None
+        self._pipelines: dict[str, tuple[int, ...] | None] = {}
+        self._datasets: dict = {}
 
     def attrs(self) -> dict:
         raw = {k: self.f.attrs[k] for k in self.f.attrs.keys()}
@@ -252,10 +254,13 @@ class HDF5Backend:
         return sorted(names)
 
     def _ds(self, name: str):
-        import h5py
-        obj = self.f.get(name)
-        if not isinstance(obj, h5py.Dataset):
-            raise CloudaugError(f"{self.path}: array {name} is missing")
+        obj = self._datasets.get(name)     # h5py's name lookup costs ~1 ms; a chunk read less
+        if obj is None:
+            import h5py
+            obj = self.f.get(name)
+            if not isinstance(obj, h5py.Dataset):
+                raise CloudaugError(f"{self.path}: array {name} is missing")
+            self._datasets[name] = obj
         return obj
 
     def shape(self, name: str) -> tuple:
@@ -286,38 +291,38 @@ class HDF5Backend:
             return np.zeros(ds.shape, dtype=ds.dtype)
         return np.asarray(ds[sel])
 
-    def _direct_ok(self, ds) -> bool | None:
-        """For an unfiltered (or fletcher32-only) chunked dataset chunked along axis 0,
-        read chunks with read_direct_chunk: h5py's selection path costs ~4x a memcpy.
-        Returns None when not applicable, else whether a fletcher32 trailer is present."""
-        cached = getattr(self, "_direct", {}).get(ds.name)
-        if cached is not None or ds.name in getattr(self, "_direct", {}):
-            return cached
+    def _pipeline(self, ds) -> tuple[int, ...] | None:
+        """The filter ids (in write order) of a dataset chunked along axis 0 only, when
+        every filter is one `_decode_chunk` undoes (shuffle, deflate, lzf, fletcher32);
+        else None and chunks go through h5py. The direct path exists because h5py's
+        selection and HDF5's filter pipeline cost several times the decode itself."""
+        if ds.name in self._pipelines:
+            return self._pipelines[ds.name]
         import h5py
-        self._direct = getattr(self, "_direct", {})
-        ok = None
+        pipeline = None
         try:
             plist = ds.id.get_create_plist()
-            filters = [plist.get_filter(i)[0] for i in range(plist.get_nfilters())]
-            if (ds.chunks and tuple(ds.chunks[1:]) == tuple(ds.shape[1:]) and ds.dtype.byteorder in "<="
-                    and set(filters) <= {h5py.h5z.FILTER_FLETCHER32}):
-                ok = bool(filters)
-        except Exception:  # noqa: BLE001
-            ok = None
-        self._direct[ds.name] = ok
-        return ok
+            filters = tuple(plist.get_filter(i)[0] for i in range(plist.get_nfilters()))
+            known = {h5py.h5z.FILTER_SHUFFLE, h5py.h5z.FILTER_DEFLATE, h5py.h5z.FILTER_FLETCHER32}
+            if _lzf_decoder() is not None:
+                known.add(h5py.h5z.FILTER_LZF)
+            if (ds.chunks and tuple(ds.chunks[1:]) == tuple(ds.shape[1:]) and ds.dtype.byteorder in "<=|"
+                    and set(filters) <= known):
+                pipeline = filters
+        except Exception:  # noqa: BLE001 - any surprise: use h5py
+            pipeline = None
+        self._pipelines[ds.name] = pipeline
+        return pipeline
 
     def read_chunk(self, name: str, k: int, reference: bool = False) -> np.ndarray:
         rows = self.chunk_rows(name)
         ds = self._ds(name)
-        trailer = None if reference else self._direct_ok(ds)
-        if trailer is not None and ds.size:
-            n = min(rows, ds.shape[0] - k * rows)
+        pipeline = None if reference else self._pipeline(ds)
+        if pipeline is not None and ds.size:
+            shape = (rows,) + tuple(ds.shape[1:])
             mask, raw = ds.id.read_direct_chunk((k * rows,) + (0,) * (ds.ndim - 1))
-            if mask == 0:
-                buf = memoryview(raw)[:-4] if trailer else memoryview(raw)
-                arr = np.frombuffer(buf, dtype=ds.dtype).reshape((rows,) + tuple(ds.shape[1:]))
-                return arr[:n]
+            arr = _decode_chunk(raw, mask, pipeline, ds.dtype, shape)
+            return arr[:min(rows, ds.shape[0] - k * rows)]
         return self.read(name, slice(k * rows, (k + 1) * rows))
 
     def chunk_location(self, name: str, k: int) -> str:
@@ -333,6 +338,80 @@ class HDF5Backend:
             self.f.close()
         except Exception:  # noqa: BLE001
             pass
+
+
+def _python_lzf():
+    """python-lzf's decoder (liblzf 3.6; ~3.5x faster than h5py's build here), if installed."""
+    try:
+        import lzf
+    except ImportError:
+        return None
+    return lambda src, nbytes: lzf.decompress(bytes(src), nbytes)
+
+
+def _h5py_lzf():
+    """h5py's own LZF decoder (the one its lzf filter uses), exported by h5py.h5z."""
+    import ctypes
+
+    import h5py.h5z
+    try:
+        c_fn = ctypes.CDLL(h5py.h5z.__file__).lzf_decompress
+    except (OSError, AttributeError):
+        return None
+    c_fn.argtypes = [ctypes.c_void_p, ctypes.c_uint, ctypes.c_void_p, ctypes.c_uint]
+    c_fn.restype = ctypes.c_uint
+
+    def decode(src, nbytes):
+        s, out = np.frombuffer(src, np.uint8), np.empty(nbytes, np.uint8)
+        n = c_fn(s.ctypes.data, len(s), out.ctypes.data, nbytes)
+        return memoryview(out)[:n] if n else None
+    return decode
+
+
+_LZF = []
+
+
+def _lzf_decoder():
+    """`(src, nbytes) -> decoded buffer or None`, or None when no decoder is found (then
+    h5py reads lzf chunks itself)."""
+    if not _LZF:
+        _LZF.append(_python_lzf() or _h5py_lzf())
+    return _LZF[0]
+
+
+def _decode_chunk(raw: bytes, mask: int, pipeline: tuple[int, ...], dtype: np.dtype,
+                  shape: tuple) -> np.ndarray:
+    """Undo HDF5's filters on one stored chunk, last filter first; bit i of `mask` set
+    means filter i was skipped when writing (lzf and deflate skip chunks they cannot shrink)."""
+    import zlib
+
+    import h5py
+    nbytes = int(np.prod(shape)) * dtype.itemsize
+    buf = memoryview(raw)
+    for i in reversed(range(len(pipeline))):
+        if mask & (1 << i):
+            continue
+        f = pipeline[i]
+        if f == h5py.h5z.FILTER_FLETCHER32:       # checksum trailer; `validate` checks content hashes
+            buf = buf[:-4]
+        elif f == h5py.h5z.FILTER_LZF:
+            out = _lzf_decoder()(buf, nbytes)
+            if out is None or len(out) != nbytes:
+                raise OSError(f"lzf chunk does not decode to {nbytes} bytes")
+            buf = memoryview(out)
+        elif f == h5py.h5z.FILTER_DEFLATE:
+            buf = memoryview(zlib.decompress(buf, bufsize=nbytes))
+        elif f == h5py.h5z.FILTER_SHUFFLE and dtype.itemsize > 1:
+            if len(buf) != nbytes:
+                raise OSError(f"chunk holds {len(buf)} bytes, expected {nbytes}")
+            planes = np.frombuffer(buf, np.uint8).reshape(dtype.itemsize, -1)
+            out = np.empty((planes.shape[1], dtype.itemsize), np.uint8)
+            for b in range(dtype.itemsize):        # byte b of every element; faster than a transposed copy
+                out[:, b] = planes[b]
+            buf = memoryview(out).cast("B")
+    if len(buf) != nbytes:
+        raise OSError(f"chunk holds {len(buf)} bytes, expected {nbytes}")
+    return np.frombuffer(buf, dtype=dtype).reshape(shape)
 
 
 def open_backend(path: Path, fmt: str | None = None):

@@ -34,6 +34,10 @@ HDF5_COMPRESSIONS = ("gzip", "lzf", "none")
 # HDF5 has no stock zstd/blosc filter (and we want files stock h5py reads without
 # plugins), so those names map to the closest stock filter; the effective one is recorded.
 HDF5_ALIASES = {"zstd": "gzip", "blosc-zstd": "gzip", "blosc": "lzf"}
+# "auto": the fastest to read per format (benchmarks/bench_loader.py). Float clouds
+# compress poorly (lzf + shuffle keeps ~0.9 of the bytes of self-supervised clouds) and
+# no stock HDF5 filter decodes near memcpy speed, so HDF5's fastest is no filter at all.
+AUTO_COMPRESSION = {"zarr": "blosc", "hdf5": "none"}
 VERSIONED_PACKAGES = ("numpy", "zarr", "numcodecs", "h5py", "torch", "open3d", "pycolmap",
                       "opencv-python-headless", "scipy")
 
@@ -123,19 +127,21 @@ def content_hash(checksums: dict, hashed_attrs: dict) -> str:
 
 
 def resolve_compression(fmt: str, compression: str | None) -> str:
-    c = (compression or ("zstd" if fmt == "zarr" else "gzip")).lower()
+    c = (compression or "auto").lower()
+    if c == "auto":
+        return AUTO_COMPRESSION[fmt]
     if fmt == "zarr":
         if c == "lzf":
             raise CloudaugError("compression 'lzf' exists only for HDF5; for Zarr use "
                                 f"one of {', '.join(ZARR_COMPRESSIONS)}")
         if c not in ZARR_COMPRESSIONS:
             raise CloudaugError(f"unknown compression {compression!r} for Zarr "
-                                f"(choose from {', '.join(ZARR_COMPRESSIONS)})")
+                                f"(choose from auto, {', '.join(ZARR_COMPRESSIONS)})")
         return c
     c = HDF5_ALIASES.get(c, c)
     if c not in HDF5_COMPRESSIONS:
         raise CloudaugError(f"unknown compression {compression!r} for HDF5 "
-                            f"(choose from {', '.join(HDF5_COMPRESSIONS + tuple(HDF5_ALIASES))})")
+                            f"(choose from auto, {', '.join(HDF5_COMPRESSIONS + tuple(HDF5_ALIASES))})")
     return c
 
 
@@ -381,9 +387,9 @@ def write_dataset(path, content: DatasetContent, format: str = "zarr", samples_p
 
     Atomic: everything goes to a temporary sibling that is renamed into place only when
     complete. Refuses an existing `path` unless `overwrite=True`. Returns the path.
-    `compression`: Zarr zstd (default) | blosc (lz4 + byte shuffle, fastest reads) |
-    blosc-zstd | gzip | none; HDF5 gzip (default) | lzf | none, each with the shuffle
-    filter (zstd/blosc-zstd map to gzip and blosc to lzf for HDF5).
+    `compression`: auto (default: the fastest to read, Zarr blosc, HDF5 none) or Zarr
+    zstd | blosc (lz4 + byte shuffle) | blosc-zstd | gzip | none; HDF5 gzip | lzf (each
+    with the shuffle filter) | none (zstd/blosc-zstd map to gzip and blosc to lzf for HDF5).
     `chunk_samples`: samples per samples/points chunk (default: about 1 MiB per chunk).
     """
     fmt = str(format).lower()
