@@ -231,3 +231,16 @@ def test_steerer_on_a_simulator_frame(trained):
     assert steerer.last["n_valid"] > 100  # the road's edges are seen
     steerer.reset()
     assert steerer(rgb, depth, T) == steer  # re-seeded resampling: same command
+
+
+def test_dataset_meta_keeps_a_camera_only_when_every_sequence_shares_it(tmp_path):
+    from cloudaug.model.train import dataset_meta
+    from cloudaug.shards import write_dataset
+    from cloudaug.shards.synthetic import synthetic_content
+    c = synthetic_content(num_frames=6, num_sequences=2, num_points=16)
+    same = dataset_meta(write_dataset(tmp_path / "same.zarr", c))
+    K = c.arrays["sequences/K"][0]
+    assert same["camera"] is not None and np.allclose(Camera.from_dict(same["camera"]).K, K)
+    c.arrays["sequences/K"] = c.arrays["sequences/K"].copy()
+    c.arrays["sequences/K"][1, 0, 0] *= 1.5                     # a second camera with another focal length
+    assert dataset_meta(write_dataset(tmp_path / "mixed.zarr", c))["camera"] is None

@@ -139,10 +139,12 @@ def dataset_meta(path: str | Path) -> dict:
 
     with open_dataset(path) as r:
         attrs = dict(r.attrs)
-        try:  # the first sequence's intrinsics and stored frame size
-            K = np.asarray(r["sequences/K"][0], dtype=np.float64)
-            h, w = (int(x) for x in r["sequences/image_size"][0])
-            camera = Camera(K, w, h).to_dict()
+        try:  # the camera every sequence shares; none when they differ (Steerer then asks for one)
+            Ks = np.asarray(r["sequences/K"], dtype=np.float64)
+            sizes = np.asarray(r["sequences/image_size"])
+            shared = len(Ks) > 0 and np.allclose(Ks, Ks[0]) and (sizes == sizes[0]).all()
+            h, w = (int(x) for x in sizes[0])
+            camera = Camera(Ks[0], w, h).to_dict() if shared else None
         except (KeyError, IndexError, CloudaugError):
             camera = None
     cfg = attrs.get("config") or {}
