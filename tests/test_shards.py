@@ -333,7 +333,7 @@ def test_hdf5_direct_decode_of_stock_h5py_chunks(tmp_path, monkeypatch, compress
         decoder = reader._python_lzf() if lzf_decoder == "python-lzf" else reader._h5py_lzf()
         if decoder is None:
             pytest.skip(f"{lzf_decoder} not available")
-        monkeypatch.setattr(reader, "_LZF", [decoder])
+        monkeypatch.setattr(reader, "_lzf_decoder", lambda: decoder)
     rng = np.random.default_rng(0)
     data = np.concatenate([rng.integers(0, 2 ** 32, (8, 64, 3), dtype=np.uint32).view(np.float32),
                            np.zeros((8, 64, 3), np.float32),

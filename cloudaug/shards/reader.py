@@ -9,8 +9,10 @@ other than cloudaug's writer fall back to zarr-python.
 """
 from __future__ import annotations
 
+import functools
 import json
 import os
+import zlib
 from pathlib import Path
 
 import numpy as np
@@ -368,23 +370,18 @@ def _h5py_lzf():
     return decode
 
 
-_LZF = []
-
-
+@functools.cache
 def _lzf_decoder():
     """`(src, nbytes) -> decoded buffer or None`, or None when no decoder is found (then
     h5py reads lzf chunks itself)."""
-    if not _LZF:
-        _LZF.append(_python_lzf() or _h5py_lzf())
-    return _LZF[0]
+    return _python_lzf() or _h5py_lzf()
 
 
 def _decode_chunk(raw: bytes, mask: int, pipeline: tuple[int, ...], dtype: np.dtype,
                   shape: tuple) -> np.ndarray:
     """Undo HDF5's filters on one stored chunk, last filter first; bit i of `mask` set
-    means filter i was skipped when writing (lzf and deflate skip chunks they cannot shrink)."""
-    import zlib
-
+    means filter i was skipped when writing (lzf, an optional filter, skips chunks it
+    cannot shrink)."""
     import h5py
     nbytes = int(np.prod(shape)) * dtype.itemsize
     buf = memoryview(raw)
