@@ -26,13 +26,14 @@ from torch import nn
 
 from cloudaug import CloudaugError, __version__
 from cloudaug.config import LabelsConfig
-from cloudaug.model.checkpoint import FORMAT_VERSION, RGBCNN_KIND, load_checkpoint, save_checkpoint
+from cloudaug.model.checkpoint import (FORMAT_VERSION, RGBCNN_KIND, ArchitectureConfig, load_checkpoint,
+                                       save_checkpoint)
 from cloudaug.model.steerer import as_uint8_rgb
 from cloudaug.model.train import override_schedule
 
 
 @dataclass
-class RGBCNNConfig:
+class RGBCNNConfig(ArchitectureConfig):
     width: int = 200            # network input size (PilotNet: 200 x 66)
     height: int = 66
     crop_top: float = 0.0       # fraction of the frame's rows cut off the top (sky) before resizing
@@ -40,20 +41,6 @@ class RGBCNNConfig:
     fc: tuple[int, ...] = (100, 50, 10)
     dropout: float = 0.2
     out_scale: float = 0.6      # output = out_scale * tanh(z), rad (the vehicle limit)
-
-    def to_dict(self) -> dict:
-        d = dataclasses.asdict(self)
-        d["channels"], d["fc"] = list(self.channels), list(self.fc)
-        return d
-
-    @staticmethod
-    def from_dict(d: dict) -> "RGBCNNConfig":
-        names = {f.name for f in dataclasses.fields(RGBCNNConfig)}
-        kw = {k: v for k, v in d.items() if k in names}
-        for k in ("channels", "fc"):
-            if k in kw:
-                kw[k] = tuple(int(x) for x in kw[k])
-        return RGBCNNConfig(**kw)
 
 
 @dataclass

@@ -7,6 +7,7 @@ baselines. Loading a file of another kind fails with a one-line CloudaugError.
 """
 from __future__ import annotations
 
+import dataclasses
 import os
 from pathlib import Path
 from typing import Any
@@ -19,6 +20,24 @@ POINTNET_KIND = "cloudaug-pointnet"
 RGBCNN_KIND = "cloudaug-rgbcnn"
 KINDS = (POINTNET_KIND, RGBCNN_KIND)
 FORMAT_VERSION = 1
+
+
+class ArchitectureConfig:
+    """Mixin for a model-architecture dataclass stored in checkpoints as a plain dict:
+    tuple fields (layer widths) are written as lists and read back as tuples of ints;
+    keys the dataclass does not know are dropped."""
+
+    def to_dict(self) -> dict:
+        return {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(self).items()}
+
+    @classmethod
+    def from_dict(cls, d: dict):
+        fields = {f.name: f for f in dataclasses.fields(cls)}
+        kw = {k: v for k, v in d.items() if k in fields}
+        for k, v in kw.items():
+            if isinstance(fields[k].default, tuple):
+                kw[k] = tuple(int(x) for x in v)
+        return cls(**kw)
 
 
 def save_checkpoint(path: str | Path, payload: dict) -> Path:

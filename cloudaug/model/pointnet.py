@@ -13,15 +13,16 @@ much faster (see benchmarks/bench_model.py and docs/model.md).
 """
 from __future__ import annotations
 
-import dataclasses
 from dataclasses import dataclass
 
 import torch
 from torch import nn
 
+from cloudaug.model.checkpoint import ArchitectureConfig
+
 
 @dataclass
-class PointNetConfig:
+class PointNetConfig(ArchitectureConfig):
     """Architecture of the regressor; stored in every checkpoint and rebuilt from it."""
 
     mlp: tuple[int, ...] = (64, 64, 64, 128, 1024)   # shared per-point MLP; last = global feature
@@ -35,21 +36,6 @@ class PointNetConfig:
     input_transform: bool = False    # 3x3 T-Net on the input points
     feature_transform: bool = False  # kxk T-Net after the first shared layer(s)
     feature_transform_after: int = 2  # apply the feature T-Net after this many shared layers
-
-    def to_dict(self) -> dict:
-        d = dataclasses.asdict(self)
-        d["mlp"] = list(self.mlp)
-        d["head"] = list(self.head)
-        return d
-
-    @staticmethod
-    def from_dict(d: dict) -> "PointNetConfig":
-        names = {f.name for f in dataclasses.fields(PointNetConfig)}
-        kw = {k: v for k, v in d.items() if k in names}
-        for k in ("mlp", "head"):
-            if k in kw:
-                kw[k] = tuple(int(x) for x in kw[k])
-        return PointNetConfig(**kw)
 
 
 NORMS = ("batch", "layer", "none")
