@@ -141,26 +141,28 @@ class Experiment:
             generate(drive, out, cfg, work=self.cache / "work" / drive.name, progress=self.progress)
         return out
 
+    def _model(self, name: str, key: str, what: str, train) -> Path:
+        """The cached checkpoint `name-key.pt`, trained by `train(out)` when missing."""
+        out = self.cache / "models" / f"{name}-{key}.pt"
+        if not out.exists():
+            self.say(f"training {what}")
+            out.parent.mkdir(parents=True, exist_ok=True)
+            train(out)
+        return out
+
     def train(self, dataset: Path, name: str) -> Path:
         from cloudaug.model import train_pointnet
         p = self.profile
-        out = self.cache / "models" / f"{name}-{_key(dataset.name, p.model_profile, p.epochs, p.seed)}.pt"
-        if not out.exists():
-            self.say(f"training PointNet {name}")
-            out.parent.mkdir(parents=True, exist_ok=True)
-            train_pointnet(dataset, out, profile=p.model_profile, epochs=p.epochs, seed=p.seed,
-                           progress=self.progress, log=None)
-        return out
+        return self._model(name, _key(dataset.name, p.model_profile, p.epochs, p.seed), f"PointNet {name}",
+                           lambda out: train_pointnet(dataset, out, profile=p.model_profile, epochs=p.epochs,
+                                                      seed=p.seed, progress=self.progress, log=None))
 
     def train_rgb(self, drive: Path, name: str) -> Path:
         from cloudaug.model import train_rgb_baseline
         p = self.profile
-        out = self.cache / "models" / f"{name}-{_key(drive.name, p.rgb_profile, p.seed)}.pt"
-        if not out.exists():
-            self.say(f"training {name}")
-            out.parent.mkdir(parents=True, exist_ok=True)
-            train_rgb_baseline(drive, out, profile=p.rgb_profile, seed=p.seed, progress=self.progress, log=None)
-        return out
+        return self._model(name, _key(drive.name, p.rgb_profile, p.seed), name,
+                           lambda out: train_rgb_baseline(drive, out, profile=p.rgb_profile, seed=p.seed,
+                                                          progress=self.progress, log=None))
 
     def evaluate(self, model: Path, depth_mode: str, town: str, noise: float = 0.0,
                  depth_model: Path | None = None) -> dict:
