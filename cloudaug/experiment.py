@@ -193,15 +193,20 @@ def _depth_model_of(dataset: Path) -> Path | None:
 
 def run_experiment(config_file: str | Path | None = None, profile: str = "fast", cache: str | Path = "experiment_cache",
                    results_dir: str | Path = "docs/results", progress: bool = True,
-                   configs: list[str] | None = None) -> dict:
+                   configs: list[str] | None = None, profile_overrides: dict | None = None) -> dict:
+    """`profile_overrides` (e.g. {"episodes": None}) apply after the file's experiment section."""
     if profile not in PROFILES:
         raise CloudaugError(f"unknown experiment profile {profile!r} (choose from {', '.join(PROFILES)})")
-    dataset_values, overrides = load_experiment_file(config_file)
+    dataset_values, file_overrides = load_experiment_file(config_file)
     prof = PROFILES[profile]
-    try:
-        prof = dataclasses.replace(prof, **{k: tuple(v) if isinstance(v, list) else v for k, v in overrides.items()})
-    except TypeError as e:
-        raise CloudaugError(f"{config_file}: experiment section: {e}") from None
+    fields = {f.name for f in dataclasses.fields(prof)}
+    for where, given in ((f"{config_file}: experiment section", file_overrides), ("--set", profile_overrides or {})):
+        unknown = sorted(set(given) - fields)
+        if unknown:
+            raise CloudaugError(f"{where}: unknown setting(s) {', '.join(unknown)} "
+                                f"(settings: {', '.join(sorted(fields))})")
+    overrides = {**file_overrides, **(profile_overrides or {})}
+    prof = dataclasses.replace(prof, **{k: tuple(v) if isinstance(v, list) else v for k, v in overrides.items()})
     if configs:
         unknown = [c for c in configs if c not in CONFIGS and c not in RGB_CONFIGS]
         if unknown:
@@ -259,7 +264,10 @@ def run_experiment(config_file: str | Path | None = None, profile: str = "fast",
                             for c in table},
         "wall_time_s": round(time.perf_counter() - t0, 1),
         "cloudaug_version": __version__, "machine": platform.platform(), "seed": prof.seed,
-        "command": f"cloudaug experiment --config {config_file} --profile {profile}",
+        "command": " ".join([f"cloudaug experiment --config {config_file} --profile {profile}"]
+                            + [f"--set {k}={json.dumps(v, separators=(',', ':'))}" for k, v in (profile_overrides or {}).items()]
+                            + [f"--only {c}" for c in configs or []]
+                            + ([f"--results {results_dir}"] if str(results_dir) != "docs/results" else [])),
         "log": ex.log,
     }
     write_results(result, ex, Path(results_dir), drive, models, rgb_models, depth_model)

@@ -32,8 +32,10 @@ def test_experiment_file_errors(tmp_path):
     with pytest.raises(CloudaugError, match="e.yaml: unknown section.*datasett"):
         load_experiment_file(p)
     p.write_text("experiment: {episodes: 1, colour: red}\n")
-    with pytest.raises(CloudaugError, match="e.yaml: experiment section"):
+    with pytest.raises(CloudaugError, match="e.yaml: experiment section: unknown setting.*colour"):
         run_experiment(p, "fast", tmp_path / "cache", tmp_path / "res", progress=False)
+    with pytest.raises(CloudaugError, match="--set: unknown setting.*epsiodes"):
+        run_experiment(None, "fast", tmp_path / "cache", tmp_path / "res", profile_overrides={"epsiodes": 2})
     with pytest.raises(CloudaugError, match="unknown experiment profile"):
         run_experiment(None, "huge", tmp_path / "cache", tmp_path / "res")
 

@@ -1,4 +1,4 @@
-"""`cloudaug experiment --config FILE [--profile fast|paper]`."""
+"""`cloudaug experiment --config FILE [--profile fast|paper] [--set FIELD=VALUE ...]`."""
 from __future__ import annotations
 
 from pathlib import Path
@@ -14,12 +14,16 @@ import click
               help="Where every stage keeps its product; a re-run only redoes what changed.")
 @click.option("--results", type=click.Path(path_type=Path), default=Path("docs/results"), show_default=True)
 @click.option("--only", multiple=True, help="Run only these configurations (repeatable), e.g. --only ours.")
+@click.option("--set", "settings", multiple=True, metavar="FIELD=VALUE",
+              help="Override a profile setting (repeatable), e.g. --set episodes=null (every start).")
 @click.option("--quiet", is_flag=True)
-def experiment_cmd(config_file, profile, cache, results, only, quiet):
+def experiment_cmd(config_file, profile, cache, results, only, settings, quiet):
     """Run the paper's comparison table end to end in the built-in simulator."""
+    from cloudaug.config import parse_override
     from cloudaug.experiment import run_experiment
 
-    res = run_experiment(config_file, profile, cache, results, progress=not quiet, configs=list(only) or None)
+    res = run_experiment(config_file, profile, cache, results, progress=not quiet, configs=list(only) or None,
+                         profile_overrides=dict(parse_override(s) for s in settings))
     for c, towns in res["configs"].items():
         click.echo(f"{c:32s} " + "  ".join(f"{t}: {v['selfsup']:.3f}/{v['gt_depth']:.3f}" for t, v in towns.items()))
     click.echo(f"wrote {results / 'experiment.md'} and {results / 'experiment.json'}")
