@@ -69,6 +69,14 @@ def _plot_paths(ex, pairs: list[tuple[str, Path, str]], town: str, out: Path, de
     plt.close(fig)
 
 
+def _episodes_text(result: dict) -> str:
+    """'8 in town01, 7 in town02': how many evaluation starts "every start" means."""
+    from cloudaug.sim import build_town
+
+    towns = sorted({t for per_town in result["configs"].values() for t in per_town})
+    return ", ".join(f"{len(build_town(t).eval_starts())} in {t}" for t in towns)
+
+
 def write_report(result: dict, ex, results_dir: Path, models: dict, rgb_models: dict, depth_model) -> None:
     _plot_perturbation(result, results_dir / "experiment_perturbation.png")
     town = "town01"
@@ -94,16 +102,17 @@ def write_report(result: dict, ex, results_dir: Path, models: dict, rgb_models: 
         for town, curve in towns.items():
             prow.append(f"| {LABELS.get(name, name)} | {town} | " + " | ".join(f"{v:.3f}" for v in curve.values()) + " |")
     s = result["profile_settings"]
+    episodes = f"{s['episodes']} episodes" if s["episodes"] else f"one episode per start: {_episodes_text(result)}"
     text = f"""# The paper's experiment in the built-in simulator
 
 Made by `{result['command']}` (profile `{result['profile']}`: {s.get('note', '')};
-overrides from the config file: {json.dumps(result.get('profile_overrides') or {})}),
+overrides of the profile, from the config file and --set: {json.dumps(result.get('profile_overrides') or {})}),
 cloudaug {result['cloudaug_version']}, seed {result['seed']}, wall time {result['wall_time_s'] / 60:.1f} min
 on {result['machine']}. The numbers in `experiment.json` are the same.
 
 Ratio on lane (fraction of frames whose whole footprint is inside the own lane, a
 collision ending the episode) over the unseen evaluation starts of each town
-({s['episodes'] or 'all'} episodes x {s['eval_frames']} frames per town). "selfsup": the
+({episodes} x {s['eval_frames']} frames per town). "selfsup": the
 datasets and the closed loop use depth from the self-supervised network trained on the
 training drive; "true depth": the simulator's depth. The RGB baselines use no depth, so
 they show one score under both.
