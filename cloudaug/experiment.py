@@ -60,10 +60,10 @@ class ExperimentProfile:
 PROFILES = {
     "fast": ExperimentProfile(
         "fast", record_frames=300, noise_injection=0.2, poses="gt", depth_profile="default",
-        model_profile="fast", rgb_profile="fast", epochs=15, num_points=1024, episodes=4, eval_frames=135,
+        model_profile="fast", rgb_profile="fast", epochs=15, num_points=1024, episodes=None, eval_frames=135,
         perturbation=(0.0, 0.05, 0.1, 0.2, 0.3), perturbation_towns=("town01",),
         note="300-frame drive, recorded poses, 1024 points, narrow PointNet (15 epochs, early stopping), "
-             "4 episodes per town, perturbation on town01 only"),
+             "every unseen start (4 per town proved too few to rank configurations), perturbation on town01 only"),
     "paper": ExperimentProfile(
         "paper", record_frames=1500, noise_injection=0.2, poses="colmap", depth_profile="quality",
         model_profile="paper", rgb_profile="paper", epochs=None, num_points=4096, episodes=None,
