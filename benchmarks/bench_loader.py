@@ -75,15 +75,14 @@ class RawMemmapDataset(Dataset):
 
 
 def make_data(root: Path, samples: int, points: int, seed: int, variants: list[str],
-              points_from: Path | None = None) -> dict:
+              clouds: np.ndarray | None = None) -> dict:
     frames = -(-samples // 3)
     c = synthetic_content(num_frames=frames, offsets=(-1.0, 0.0, 1.0), num_points=points, seed=seed)
     for k in list(c.arrays):
         if k.startswith("samples/"):
             c.arrays[k] = c.arrays[k][:samples]
-    if points_from is not None:
-        with open_dataset(points_from) as src:
-            c.arrays["samples/points"] = src.points_batch(np.arange(samples) % len(src))
+    if clouds is not None:
+        c.arrays["samples/points"] = clouds
     for s in ("train", "val", "test"):                 # read everything: one "split" of all samples
         c.arrays[f"splits/{s}"] = np.arange(samples) if s == "train" else np.zeros(0, np.int64)
     paths = {}
@@ -146,10 +145,12 @@ def main() -> None:
     workers = [int(w) for w in args.workers.split(",")]
     orders = args.orders.split(",")
     with tempfile.TemporaryDirectory(prefix="cloudaug-bench-") as tmp:
+        clouds = None
         if args.points_from is not None:
             with open_dataset(args.points_from) as src:
-                args.points = src.num_points
-        paths = make_data(Path(tmp), args.samples, args.points, args.seed, variants, args.points_from)
+                clouds = src.points_batch(np.arange(args.samples) % len(src))
+            args.points = clouds.shape[1]
+        paths = make_data(Path(tmp), args.samples, args.points, args.seed, variants, clouds)
         sources = {v: CloudDataset(paths[v], split="train") for v in variants}
         chunk_rows = sources[variants[0]].chunk_rows
         sources["raw"] = RawMemmapDataset(paths["raw"], np.arange(args.samples), chunk_rows)
