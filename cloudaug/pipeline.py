@@ -33,14 +33,14 @@ from cloudaug.io.layouts import load_drive
 from cloudaug.labels import delta_x_for_offsets, lookahead_targets, steering_from_dx
 
 
-def input_fingerprint(path: Path) -> str:
-    """sha256 over the input's files (frames or video, intrinsics, timestamps, poses), as
-    its input layout lists them."""
+def input_fingerprint(path: Path, calibration: str | None = None) -> str:
+    """sha256 over the input's files (frames or video, calibration, timestamps, poses), as
+    its input layout lists them; `calibration` is the frames.calibration setting."""
     from cloudaug.io.layouts import layout_of
     path = Path(path)
     layout = layout_of(path)
     h = hashlib.sha256()
-    for f in (layout.files(path) if layout is not None else [path]):
+    for f in (layout.files(path, calibration) if layout is not None else [path]):
         h.update(f.name.encode())
         with open(f, "rb") as fh:
             for block in iter(lambda: fh.read(1 << 20), b""):
@@ -247,7 +247,7 @@ def prepare_drive(item: tuple[int, str, str, str, bool], cfg: Config) -> Prepare
     try:
         seq = load_drive(Path(path), cfg.frames)
         seq.name = name
-        fingerprint = input_fingerprint(Path(path))
+        fingerprint = input_fingerprint(Path(path), cfg.frames.calibration)
         work = Path(work_dir)
         work.mkdir(parents=True, exist_ok=True)
         q_frames = _frames_stage(seq, cfg, work, progress)

@@ -444,6 +444,35 @@ def test_named_calibration_missing(tmp_path):
         load_folder(drive, FramesConfig(width=8, height=8, calibration="nope.yaml"))
 
 
+
+def test_input_fingerprint_covers_the_calibration_in_use(tmp_path):
+    """The fingerprint changes with the content of a calibration file named by
+    frames.calibration (outside the drive too) and of intrinsics.json beside a video,
+    and stays put when only an unused file changes."""
+    from cloudaug.pipeline import input_fingerprint
+    drive = tmp_path / "d"
+    drive.mkdir()
+    for i in range(2):
+        cv2.imwrite(str(drive / f"{i}.png"), np.zeros((8, 8, 3), np.uint8))
+    calib = tmp_path / "cam.yaml"
+    calib.write_text("a")
+    named = input_fingerprint(drive, str(calib))
+    assert named != input_fingerprint(drive)
+    calib.write_text("b")
+    changed = input_fingerprint(drive, str(calib))
+    assert changed != named
+    (tmp_path / "unused.yaml").write_text("x")
+    assert input_fingerprint(drive, str(calib)) == changed
+
+    vid = tmp_path / "v" / "drive.mp4"
+    vid.parent.mkdir()
+    vid.write_bytes(b"not decoded here")
+    bare = input_fingerprint(vid)
+    (vid.parent / "intrinsics.json").write_text("{}")
+    with_intrinsics = input_fingerprint(vid)
+    (vid.parent / "intrinsics.json").write_text('{"fx": 1}')
+    assert len({bare, with_intrinsics, input_fingerprint(vid)}) == 3
+
 def test_generate_undistorts_a_distorted_drive_and_reports_the_lens(tmp_path):
     """The bundled sample drive seen through a barrel lens (its frames remapped through the
     lens, its depth warped into the undistorted pinhole): generate undistorts the frames

@@ -93,12 +93,11 @@ def _resize(img: np.ndarray, width: int, height: int) -> np.ndarray:
     return cv2.resize(img, (width, height), interpolation=interp)
 
 
-def calibration_file(root: Path, cfg: FramesConfig | None = None) -> Path | None:
+def calibration_file(root: Path, named: str | None = None) -> Path | None:
     """The calibration file of the drive at `root` (the frames' folder or the video's):
-    `frames.calibration` when set (a relative path names a file inside the drive when one
-    is there, else is taken from the working directory), else the first of
-    CALIBRATION_FILES beside the frames, else None."""
-    named = getattr(cfg, "calibration", None) if cfg is not None else None
+    `named` (the frames.calibration setting) when set (a relative path names a file inside
+    the drive when one is there, else is taken from the working directory), else the first
+    of CALIBRATION_FILES beside the frames, else None."""
     if named:
         p = Path(named)
         if not p.is_absolute() and (root / p).is_file():
@@ -112,7 +111,7 @@ def calibration_file(root: Path, cfg: FramesConfig | None = None) -> Path | None
 def _native_lens(root: Path, native_w: int, native_h: int, cfg: FramesConfig, what: Path) -> Lens:
     """Lens at the input's native size: the calibration file (see `calibration_file`), else
     --fov (pinhole), else an error."""
-    ij = calibration_file(root, cfg)
+    ij = calibration_file(root, cfg.calibration)
     if ij is not None:
         lens = read_calibration(ij)
         if (lens.width, lens.height) != (native_w, native_h):

@@ -2,7 +2,8 @@
 same `Sequence`, looked up through `cloudaug.registry.INPUT_LAYOUTS`.
 
 A layout has `detect(path) -> bool` (is this a drive of mine?), `load(path, cfg) ->
-Sequence` and `files(path) -> list[Path]` (what the input fingerprint hashes). The first
+Sequence` and `files(path, calibration=None) -> list[Path]` (what the input fingerprint
+hashes; `calibration` is the frames.calibration setting). The first
 layout that detects a path reads it. A new layout (e.g. KITTI raw) is one module that
 calls `INPUT_LAYOUTS.register(name, Layout())`.
 """
@@ -24,8 +25,8 @@ class VideoFile:
     def load(self, path: Path, cfg):
         return load_video(path, cfg)
 
-    def files(self, path: Path) -> list[Path]:
-        return [path] + _calibration(path.parent)
+    def files(self, path: Path, calibration: str | None = None) -> list[Path]:
+        return [path] + _calibration(path.parent, calibration)
 
 
 class FrameFolder:
@@ -38,18 +39,19 @@ class FrameFolder:
     def load(self, path: Path, cfg):
         return load_folder(path, cfg)
 
-    def files(self, path: Path) -> list[Path]:
+    def files(self, path: Path, calibration: str | None = None) -> list[Path]:
         beside = [path / n for n in ("intrinsics.json", "timestamps.txt", "poses.txt") if (path / n).is_file()]
-        return list_frame_files(frames_folder(path)) + beside + _calibration(path)
+        return list_frame_files(frames_folder(path)) + beside + _calibration(path, calibration, listed=beside)
 
 
-def _calibration(root: Path) -> list[Path]:
-    """A calibration file other than intrinsics.json found by name (io/frames.CALIBRATION_FILES)."""
+def _calibration(root: Path, named: str | None = None, listed: list[Path] = []) -> list[Path]:
+    """The drive's calibration file (io/frames.calibration_file: `named`, the frames.calibration
+    setting, else the first of CALIBRATION_FILES beside the frames) unless already listed."""
     try:
-        f = calibration_file(root)
+        f = calibration_file(root, named)
     except CloudaugError:
         return []
-    return [f] if f is not None and f.name != "intrinsics.json" else []
+    return [f] if f is not None and f not in listed else []
 
 
 INPUT_LAYOUTS.register("video", VideoFile())

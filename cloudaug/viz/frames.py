@@ -81,7 +81,7 @@ def drive_frames(meta: DatasetMeta, dataset: Path) -> list[DriveFrames]:
             d.reason = f"the input drive {inp.get('path')!r} recorded in the dataset is not on disk here"
             continue
         d.path = p
-        if inp.get("fingerprint") and input_fingerprint(p) != inp["fingerprint"]:
+        if inp.get("fingerprint") and input_fingerprint(p, fc.get("calibration")) != inp["fingerprint"]:
             d.reason = f"the input drive at {p} has changed since the dataset was built (fingerprint differs)"
             continue
         if p.is_dir():
