@@ -16,7 +16,7 @@ import pytest
 from cloudaug import CloudaugError
 from cloudaug.config import PosesConfig
 from cloudaug.poses import pipeline as pp
-from cloudaug.poses.keyframes import select_keyframes, stop_segments
+from cloudaug.poses.keyframes import select_keyframes, stop_segments, stops_from_poses
 from cloudaug.poses.pipeline import translation_jumps
 
 FPS = 10.0
@@ -102,6 +102,21 @@ def test_keyframes_by_parallax_skip_a_stop_and_its_forced_gap_keys():
     assert not stopped.any()
 
 
+def test_stops_from_a_pose_file_with_gps_like_jitter():
+    """Poses that stand still (within 5 mm of jitter, 1 m steps when moving) for 1.9 s are a
+    stop: every frame of it but the first; a 0.5-s halt is not, nor is slow steady motion."""
+    x, T, _ = drive_with_stop()
+    rng = np.random.default_rng(0)
+    T = T.copy()
+    T[:, :3, 3] += rng.normal(0, 0.005, (len(T), 3))
+    t = np.arange(len(T)) / FPS
+    assert np.flatnonzero(stops_from_poses(T, t)).tolist() == list(range(11, 30))
+    assert not stops_from_poses(T[:16], t[:16]).any()           # 0.5 s standing: a halt, kept
+    slow = np.tile(np.eye(4), (40, 1, 1))
+    slow[:, 0, 3] = np.arange(40) * 0.05                          # steady 0.05 m a frame
+    assert not stops_from_poses(slow, np.arange(40) / FPS).any()
+
+
 def test_speed_check_with_the_moving_clock_does_not_flag_a_stop():
     x, T, imgs = drive_with_stop()
     keys = np.r_[0:11, 30:40]
@@ -140,6 +155,18 @@ def test_frames_of_a_stop_get_the_stop_pose(tmp_path, monkeypatch):
     # without keyframes by parallax nothing changes: frame count keyframes, no stops
     res0 = pp.estimate_poses(seq, PosesConfig(scale="none", keyframe_max_gap=5), tmp_path / "w0", progress=False)
     assert res0.stationary is None and "stopped_frames" not in res0.quality
+
+
+def test_a_pose_file_with_a_stop_marks_the_stop(tmp_path):
+    """With poses from a file, the frames where they stand still are stopped (not base frames)."""
+    from cloudaug.io.posefiles import write_kitti
+    x, T, imgs = drive_with_stop()
+    seq = fake_sequence(tmp_path, imgs)
+    write_kitti(tmp_path / "poses.txt", T)
+    res = pp.estimate_poses(seq, PosesConfig(source=str(tmp_path / "poses.txt"), scale="none"), tmp_path / "w",
+                            progress=False)
+    assert np.flatnonzero(res.stationary).tolist() == list(range(11, 30))
+    assert res.quality["stopped_frames"] == 19
 
 
 def test_flagged_poses_try_the_remedies_then_stop_with_the_attempts(tmp_path, monkeypatch):

@@ -99,3 +99,29 @@ def stop_segments(images: np.ndarray, times: np.ndarray, stop_px: float = 0.5,
     dt = np.diff(times, prepend=times[0])
     dt[stopped] = 0.0
     return stopped, times[0] + np.cumsum(dt)
+
+
+def stops_from_poses(T_wc: np.ndarray, times: np.ndarray, rel_step: float = 0.02,
+                     min_s: float = 1.0) -> np.ndarray:
+    """Stops of a drive whose poses are given (a pose file): `stopped` (F,) bool as in
+    `stop_segments`, with a run's frames all within rel_step x the typical moving step
+    (90th percentile of the per-frame camera displacement, so the test has no unit) of
+    the run's first frame, for at least `min_s` seconds."""
+    C = np.asarray(T_wc, dtype=np.float64)[:, :3, 3]
+    F = len(C)
+    stopped = np.zeros(F, bool)
+    if F < 2:
+        return stopped
+    typical = float(np.percentile(np.linalg.norm(np.diff(C, axis=0), axis=1), 90))
+    if typical <= 0:
+        return stopped
+    starts = [0]
+    for i in range(1, F):
+        if np.linalg.norm(C[i] - C[starts[-1]]) >= rel_step * typical:
+            starts.append(i)
+    bounds = starts + [F]
+    for a, b in zip(bounds[:-1], bounds[1:]):
+        if times[b - 1] - times[a] >= min_s:
+            stopped[a + 1:b] = True
+    return stopped
+

@@ -458,8 +458,10 @@ def _sfm_with_remedies(sequence, cfg: PosesConfig, root: Path, seed: int, progre
 # ----------------------------------------------------------------------------- main
 
 def poses_from_file(sequence, cfg: PosesConfig, work_dir, progress: bool, seed: int, path) -> PoseResult:
-    """A KITTI or TUM pose file, taken as camera-to-world (the `file` pose source)."""
+    """A KITTI or TUM pose file, taken as camera-to-world (the `file` pose source). Its stops
+    are where the poses stand still (keyframes.stops_from_poses): no base frames, as with SfM."""
     from cloudaug.io.posefiles import read_poses
+    from cloudaug.poses.keyframes import stops_from_poses
     path = Path(path)
     if not path.is_file():
         raise CloudaugError(f"{path}: pose file not found (poses.source is 'colmap' or a KITTI/TUM file)")
@@ -467,7 +469,11 @@ def poses_from_file(sequence, cfg: PosesConfig, work_dir, progress: bool, seed: 
     T = _select_rows(T_all, stamps, sequence, path)
     quality = {"source": str(path), "registered_ratio": 1.0, "num_models": 1, "mapper": "file",
                "interpolated_frames": 0}
-    return PoseResult(T_wc=T, quality=quality, keyframes=np.arange(len(T)), interpolated=np.zeros(len(T), bool))
+    stopped = stops_from_poses(T, _times(sequence), min_s=STOP_MIN_S)
+    if stopped.any():
+        quality["stopped_frames"] = int(stopped.sum())
+    return PoseResult(T_wc=T, quality=quality, keyframes=np.arange(len(T)), interpolated=np.zeros(len(T), bool),
+                      stationary=stopped if stopped.any() else None)
 
 
 def metric_scale(T: np.ndarray, points: np.ndarray, timestamps, cfg: PosesConfig, seed: int) -> tuple[float, dict]:
