@@ -28,11 +28,12 @@ from cloudaug.stats import bootstrap_summary, paired_difference
 # name -> the config overrides that make the ablation (paper, Table I)
 CONFIGS: dict[str, dict] = {
     "ours": {},
-    "single_trajectory": {"trajectories.offsets": []},            # reference trajectory only
+    "single_trajectory": {"trajectories.offsets": [], "trajectories.yaw_deg": None},   # reference trajectory only
     "shift_only": {"trajectories.fill_in": "none"},               # no alignment / fill-in
     "no_edge_filter": {"clouds.edge_filter": False},              # full cloud
     "no_max_depth": {"clouds.max_depth": 1000.0},                 # no 20 m cut
     "all_prior_points": {"trajectories.fill_in": "all"},
+    "no_yaw": {"trajectories.yaw_deg": None},                     # lateral shifts only, as in the paper
 }
 RGB_CONFIGS = ("supervised_rgb", "supervised_rgb_noise_injection")
 DEPTH_MODES = ("selfsup", "gt_depth")
@@ -61,6 +62,7 @@ class ExperimentProfile:
     note: str = ""
     record_town: str = "town01"                  # town of the training drives
     eval_towns: tuple[str, ...] = TOWNS          # any simulator town name: town01, clutter01, seed:N[:clutter=K]
+    depth_modes: tuple[str, ...] = DEPTH_MODES   # which depth sources get datasets, models and evaluations
 
 
 PROFILES = {
@@ -68,7 +70,10 @@ PROFILES = {
         "fast", record_frames=300, noise_injection=0.2, poses="gt", depth_profile="default",
         model_profile="fast", rgb_profile="fast", epochs=15, num_points=1024, episodes=None, eval_frames=135,
         perturbation=(0.0, 0.05, 0.1, 0.2, 0.3), perturbation_towns=("town01",), train_seeds=(0, 1, 2),
-        note="300-frame drive, recorded poses, 1024 points, narrow PointNet (15 epochs, early stopping), "
+        # patience = epochs: validation loss of one short drive jumps between epochs, and early
+        # stopping after 3 cut two of three seeds at epoch 7-8 (docs/results/levers.md)
+        train_overrides={"patience": 15},
+        note="300-frame drive, recorded poses, 1024 points, narrow PointNet (15 epochs, the best on val kept), "
              "three training seeds, every unseen start, perturbation on town01 only (seed 0)"),
     "paper": ExperimentProfile(
         "paper", record_frames=1500, noise_injection=0.2, poses="colmap", depth_profile="quality",
@@ -236,6 +241,9 @@ def run_experiment(config_file: str | Path | None = None, profile: str = "fast",
         if not isinstance(prof.train_overrides, dict) or set(prof.train_overrides) - known:
             raise CloudaugError(f"experiment setting train_overrides: expected a mapping of TrainConfig fields "
                                 f"({', '.join(sorted(known))}), got {prof.train_overrides!r}")
+    if not prof.depth_modes or set(prof.depth_modes) - set(DEPTH_MODES) or isinstance(prof.depth_modes, str):
+        raise CloudaugError(f"experiment setting depth_modes: expected a non-empty list of {', '.join(DEPTH_MODES)}, "
+                            f"got {prof.depth_modes!r}")
     if configs:
         unknown = [c for c in configs if c not in CONFIGS and c not in RGB_CONFIGS]
         if unknown:
@@ -253,7 +261,8 @@ def run_experiment(config_file: str | Path | None = None, profile: str = "fast",
     # models[(config, depth mode)] = one checkpoint per training seed; RGB baselines under mode "rgb"
     models: dict[tuple[str, str], list[Path]] = {}
     depth_model = None
-    for mode in DEPTH_MODES:
+    modes = tuple(m for m in DEPTH_MODES if m in prof.depth_modes)
+    for mode in modes:
         for c in chosen:
             ds = ex.dataset(drive, c, mode)
             if mode == "selfsup" and depth_model is None:
@@ -272,18 +281,19 @@ def run_experiment(config_file: str | Path | None = None, profile: str = "fast",
         return np.array([[e["ratio_on_lane"] for e in ex.evaluate(m, run_mode, town, 0.0, dm)["episodes"]]
                          for m in models[(c, run_mode)]])
 
-    scores = {c: {t: {mode: starts(c, mode, t) for mode in DEPTH_MODES} for t in prof.eval_towns}
+    scores = {c: {t: {mode: starts(c, mode, t) for mode in modes} for t in prof.eval_towns}
               for c in [*chosen, *rgb_chosen]}
-    table = {c: {t: {mode: bootstrap_summary(scores[c][t][mode]) for mode in DEPTH_MODES} for t in prof.eval_towns}
+    table = {c: {t: {mode: bootstrap_summary(scores[c][t][mode]) for mode in modes} for t in prof.eval_towns}
              for c in scores}
     # every configuration against ours, paired on the same starts (and seeds)
-    versus = {c: {t: {mode: paired_difference(scores[c][t][mode], scores["ours"][t][mode]) for mode in DEPTH_MODES}
+    versus = {c: {t: {mode: paired_difference(scores[c][t][mode], scores["ours"][t][mode]) for mode in modes}
                   for t in prof.eval_towns} for c in scores if c != "ours" and "ours" in scores}
     mean_over_towns = {c: {mode: bootstrap_summary(np.concatenate([scores[c][t][mode] for t in prof.eval_towns], axis=1))
-                           for mode in DEPTH_MODES} for c in scores}
+                           for mode in modes} for c in scores}
 
     perturbation: dict[str, dict] = {}
-    pert_models = {"ours": models.get(("ours", "selfsup")), "supervised_rgb": models.get(("supervised_rgb", "rgb"))}
+    pert_models = {"ours": models.get(("ours", "selfsup")) if "selfsup" in modes else None,
+                   "supervised_rgb": models.get(("supervised_rgb", "rgb"))}
     for name, ms in pert_models.items():
         if not ms:
             continue

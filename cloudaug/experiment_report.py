@@ -9,7 +9,8 @@ import numpy as np
 LABELS = {
     "ours": "Ours", "single_trajectory": "Single trajectory", "shift_only": "Shift only (no alignment / fill-in)",
     "no_edge_filter": "Full cloud (no edge filter)", "no_max_depth": "No max distance",
-    "all_prior_points": "All prior points", "supervised_rgb": "Supervised RGB",
+    "all_prior_points": "All prior points", "no_yaw": "No heading perturbations (lateral shifts only)",
+    "supervised_rgb": "Supervised RGB",
     "supervised_rgb_noise_injection": "Supervised RGB + noise injection",
 }
 
@@ -83,6 +84,14 @@ def _cell(x: dict) -> str:
 
 
 GOAL_MEAN, GOAL_MIN_START = 0.95, 0.8      # issue 12: ours, self-supervised depth, every unseen start
+MODE_WORDS = {"selfsup": "self-supervised depth", "gt_depth": "true depth"}
+MODE_COLUMNS = {"selfsup": "selfsup", "gt_depth": "true depth"}
+
+
+def _modes(result: dict) -> list[str]:
+    """The depth modes this run evaluated, in table order."""
+    first = next(iter(next(iter(result["configs"].values())).values()))
+    return [m for m in MODE_WORDS if m in first]
 
 
 def reading(result: dict) -> list[str]:
@@ -91,8 +100,10 @@ def reading(result: dict) -> list[str]:
     out = []
     towns = list(next(iter(result["configs"].values())))
     ours = result["configs"].get("ours")
+    modes = _modes(result)
     if ours is not None:
-        for mode, word in (("selfsup", "self-supervised depth"), ("gt_depth", "true depth")):
+        for mode in modes:
+            word = MODE_WORDS[mode]
             m = result["mean_over_towns"]["ours"][mode]
             worst = min((v, t, i) for t in towns for i, v in enumerate(ours[t][mode]["starts"]))
             ok = m["mean"] >= GOAL_MEAN and worst[0] >= GOAL_MIN_START
@@ -103,7 +114,7 @@ def reading(result: dict) -> list[str]:
                        + "; ".join(f"{t} " + ", ".join(f"{x:.3f}" for x in ours[t][mode]["seeds"]) for t in towns)
                        + ".")
     for c, per_town in result.get("versus_ours", {}).items():
-        for mode in ("selfsup", "gt_depth"):
+        for mode in modes:
             v = [f"{t} {per_town[t][mode]['verdict']} ({per_town[t][mode]['diff']:+.3f})" for t in towns]
             out.append(f"{LABELS.get(c, c)} vs ours ({mode}): " + ", ".join(v) + ".")
     return out
@@ -121,18 +132,21 @@ def write_report(result: dict, ex, results_dir: Path, models: dict, depth_model)
         _plot_paths(ex, pairs, town, results_dir / "experiment_paths.png", depth_model)
 
     eval_towns = list(next(iter(result["configs"].values())))      # the towns this run evaluated
-    rows = ["| configuration | " + " | ".join(f"{t} {m}" for t in eval_towns for m in ("selfsup", "true depth"))
-            + " | mean selfsup | mean true depth |", "|---|" + "---|" * (2 * len(eval_towns) + 2)]
+    modes = _modes(result)
+    n_cols = len(eval_towns) * len(modes)
+    rows = ["| configuration | " + " | ".join(f"{t} {MODE_COLUMNS[m]}" for t in eval_towns for m in modes)
+            + " | " + " | ".join(f"mean {MODE_COLUMNS[m]}" for m in modes) + " |",
+            "|---|" + "---|" * (n_cols + len(modes))]
     for c, towns in result["configs"].items():
-        cells = [_cell(towns[t][m]) for t in eval_towns for m in ("selfsup", "gt_depth")]
+        cells = [_cell(towns[t][m]) for t in eval_towns for m in modes]
         rows.append(f"| {LABELS.get(c, c)} | " + " | ".join(cells) + " | "
-                    + " | ".join(_cell(result["mean_over_towns"][c][m]) for m in ("selfsup", "gt_depth")) + " |")
-    vrows = ["| configuration - ours | " + " | ".join(f"{t} {m}" for t in eval_towns for m in ("selfsup", "true depth"))
-             + " |", "|---|" + "---|" * (2 * len(eval_towns))]
+                    + " | ".join(_cell(result["mean_over_towns"][c][m]) for m in modes) + " |")
+    vrows = ["| configuration - ours | " + " | ".join(f"{t} {MODE_COLUMNS[m]}" for t in eval_towns for m in modes)
+             + " |", "|---|" + "---|" * n_cols]
     for c, towns in result.get("versus_ours", {}).items():
         cells = []
         for t in eval_towns:
-            for m in ("selfsup", "gt_depth"):
+            for m in modes:
                 d = towns[t][m]
                 cells.append(f"{d['diff']:+.3f} [{d['ci95'][0]:+.2f}, {d['ci95'][1]:+.2f}] {d['verdict']}")
         vrows.append(f"| {LABELS.get(c, c)} | " + " | ".join(cells) + " |")
@@ -142,12 +156,12 @@ def write_report(result: dict, ex, results_dir: Path, models: dict, depth_model)
     srows = []
     if "ours" in result["configs"]:
         for t in eval_towns:
-            for m in ("selfsup", "gt_depth"):
+            for m in modes:
                 x = result["configs"]["ours"][t][m]
                 srows.append(f"| {t} | {m} | " + " ".join(f"{v:.2f}" for v in x["starts"]) + " | "
                              + " ".join(f"{v:.3f}" for v in x["seeds"]) + " |")
-    prow = ["| policy | town | " + " | ".join(f"{float(k) * 100:g} %" for k in
-                                              next(iter(next(iter(result['perturbation'].values())).values()))) + " |"]
+    curves = [curve for towns in result["perturbation"].values() for curve in towns.values()]
+    prow = ["| policy | town | " + " | ".join(f"{float(k) * 100:g} %" for k in (curves[0] if curves else [])) + " |"]
     prow.append("|---|---|" + "---|" * (len(prow[0].split("|")) - 4))
     for name, towns in result["perturbation"].items():
         for town, curve in towns.items():

@@ -10,6 +10,10 @@ dataset:
     min_offset: -2.0
     max_offset: 2.0
     fill_in: missing
+    # heading perturbations (beyond the paper): each lateral sample also seen from a camera
+    # turned by -6 and +6 degrees, labelled by the same look-ahead geometry. A drifting car has
+    # a heading error too; on town01 they lifted ours from 0.88 to 0.95 (docs/results/levers.md)
+    yaw_deg: [-6, 6]
   labels:
     lookahead_m: 5.0
     wheelbase_m: 2.5        # the simulator car's; alpha = 2 L / lookahead^2 (pure pursuit)

@@ -2,14 +2,19 @@
 """Measure one training lever for ours (self-supervised depth) against the experiment's models.
 
     python scripts/lever_run.py --set '{"patience": 15}' --towns town01,town02 [--seeds 0,1,2]
-        [--cache experiment_cache] [--json docs/results/lever_patience.json]
+        [--baseline-set '{"patience": 15}'] [--dataset-set '{"trajectories.yaw_deg": [-6, 6]}']
+        [--epochs N] [--record-frames N] [--cache experiment_cache] [--json docs/results/lever_patience.json]
 
 Uses the cache of `cloudaug experiment --config datasets/paper.yaml --profile fast` (run it
 first: the drive, the self-supervised depth network, the ours/selfsup dataset and the
 baseline models come from there). Trains ours on the same dataset with the lever (the
 profile's `train_overrides`), one model per seed, evaluates each on every start of the
 towns, and compares with the baseline models (the same seeds without the lever), paired
-start by start (cloudaug/stats.py).
+start by start (cloudaug/stats.py). `--baseline-set` gives the baseline's own training
+overrides; `--dataset-set` changes the lever's dataset (generate config values, e.g. heading
+perturbations), `--epochs` its epochs (e.g. fewer over a dataset with more samples per frame),
+`--record-frames` the length of its training drive (a longer drive of the same town,
+with its own self-supervised depth network, which its models then drive with).
 """
 from __future__ import annotations
 
@@ -28,6 +33,10 @@ from cloudaug.stats import bootstrap_summary, paired_difference
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--set", dest="overrides", required=True, help="TrainConfig fields as JSON")
+    ap.add_argument("--baseline-set", default="{}", help="TrainConfig fields of the baseline as JSON")
+    ap.add_argument("--dataset-set", default="{}", help="generate config values of the lever's dataset as JSON")
+    ap.add_argument("--epochs", type=int, default=None, help="the lever's epochs (default: the profile's)")
+    ap.add_argument("--record-frames", type=int, default=None, help="the lever's training drive length")
     ap.add_argument("--towns", default="town01,town02")
     ap.add_argument("--seeds", default="0,1,2")
     ap.add_argument("--config", default="datasets/paper.yaml")
@@ -37,19 +46,29 @@ def main() -> None:
     seeds = [int(s) for s in args.seeds.split(",")]
     towns = args.towns.split(",")
     values, _ = load_experiment_file(args.config)
-    base = Experiment(PROFILES["fast"], flatten_config(values), args.cache)
-    lever = Experiment(dataclasses.replace(PROFILES["fast"], train_overrides=json.loads(args.overrides)),
-                       flatten_config(values), args.cache)
-    drive = base.record("train", 0.0)
-    ds = base.dataset(drive, "ours", "selfsup")
+    fast = PROFILES["fast"]
+    base = Experiment(dataclasses.replace(fast, train_overrides=json.loads(args.baseline_set) or None),
+                      flatten_config(values), args.cache)
+    lever = Experiment(dataclasses.replace(fast, train_overrides=json.loads(args.overrides) or None,
+                                           epochs=args.epochs or fast.epochs,
+                                           record_frames=args.record_frames or fast.record_frames),
+                       {**flatten_config(values), **json.loads(args.dataset_set)}, args.cache)
+    datasets = {"baseline": base.dataset(base.record("train", 0.0), "ours", "selfsup"),
+                "lever": lever.dataset(lever.record("train", 0.0), "ours", "selfsup")}
     from cloudaug.data import open_dataset
-    with open_dataset(ds) as r:
-        dm = r.meta.depth_model_path
-    out: dict = {"lever": json.loads(args.overrides), "seeds": seeds, "dataset": str(ds), "towns": {}}
+    depth_models = {}
+    for name, ds in datasets.items():
+        with open_dataset(ds) as r:
+            depth_models[name] = r.meta.depth_model_path
+    out: dict = {"lever": json.loads(args.overrides), "baseline_train": json.loads(args.baseline_set),
+                 "lever_dataset": json.loads(args.dataset_set), "lever_epochs": lever.profile.epochs,
+                 "lever_record_frames": lever.profile.record_frames,
+                 "seeds": seeds, "datasets": {k: str(v) for k, v in datasets.items()}, "towns": {}}
     for t in towns:
         scores = {}
         for name, ex in (("baseline", base), ("lever", lever)):
-            ms = [ex.train(ds, "ours-selfsup", s) for s in seeds]
+            ms = [ex.train(datasets[name], "ours-selfsup", s) for s in seeds]
+            dm = depth_models[name]
             scores[name] = np.array([[e["ratio_on_lane"] for e in ex.evaluate(m, "selfsup", t, 0.0, dm)["episodes"]]
                                      for m in ms])
         out["towns"][t] = {"baseline": bootstrap_summary(scores["baseline"]), "lever": bootstrap_summary(scores["lever"]),

@@ -8,11 +8,19 @@ from cloudaug.experiment import CONFIGS, PROFILES, RGB_CONFIGS, load_experiment_
 
 
 def test_every_ablation_changes_exactly_what_it_names():
-    base = load_config()
-    hashes = {load_config(values=v).hash() for v in CONFIGS.values()}
-    assert len(hashes) == len(CONFIGS)                   # all different, "ours" = the defaults
-    assert load_config(values=CONFIGS["ours"]).hash() == base.hash()
-    assert load_config(values=CONFIGS["single_trajectory"]).trajectories.offset_list() == []
+    from pathlib import Path
+
+    from cloudaug.config import flatten_config
+    values, _ = load_experiment_file(Path(__file__).resolve().parents[1] / "datasets" / "paper.yaml")
+    values = flatten_config(values)
+    base = load_config(values=values)
+    hashes = {load_config(values={**values, **v}).hash() for v in CONFIGS.values()}
+    assert len(hashes) == len(CONFIGS)                   # all different, "ours" = the experiment's dataset
+    assert load_config(values={**values, **CONFIGS["ours"]}).hash() == base.hash()
+    assert load_config(values={**values, **CONFIGS["no_yaw"]}).trajectories.yaw_deg is None
+    assert base.trajectories.yaw_deg
+    single = load_config(values={**values, **CONFIGS["single_trajectory"]}).trajectories
+    assert single.offset_list() == [] and single.yaw_deg is None
     assert load_config(values=CONFIGS["shift_only"]).trajectories.fill_in == "none"
     assert load_config(values=CONFIGS["no_edge_filter"]).clouds.edge_filter is False
     assert load_config(values=CONFIGS["all_prior_points"]).trajectories.fill_in == "all"
@@ -82,3 +90,16 @@ def test_the_reading_checks_the_goal_on_the_mean_and_the_worst_start():
     assert "is met" in reading(res([1.0, 0.96, 0.95]))[0]
     assert "is not met" in reading(res([1.0, 1.0, 1.0, 0.79]))[0]        # mean 0.95, one start below 0.8
     assert "is not met" in reading(res([0.9, 0.9]))[0] and "town01 #0" in reading(res([0.9, 0.9]))[0]
+
+
+def test_depth_modes_are_checked_and_the_reading_covers_only_those_run(tmp_path):
+    from cloudaug.experiment_report import reading
+    for bad in ([], ["lidar"], "selfsup"):
+        with pytest.raises(CloudaugError, match="depth_modes"):
+            run_experiment(None, "fast", tmp_path / "cache", tmp_path / "res", progress=False,
+                           profile_overrides={"depth_modes": bad})
+    x = {"mean": 0.97, "ci95": [0.9, 1.0], "starts": [0.97], "seeds": [0.97]}
+    res = {"configs": {"ours": {"seed:3": {"selfsup": x}}}, "mean_over_towns": {"ours": {"selfsup": x}},
+           "versus_ours": {}}
+    lines = reading(res)
+    assert len(lines) == 1 and lines[0].startswith("Ours with self-supervised depth") and "is met" in lines[0]

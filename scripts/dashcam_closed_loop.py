@@ -1,0 +1,106 @@
+#!/usr/bin/env python
+"""Issue 16, closed loop: a PointNet trained on the dash-cam dataset drives from dash-cam
+frames → docs/results/dashcam_closed_loop.{md,json}.
+
+    python scripts/dashcam_closed_loop.py --work /tmp/dashcam [--seeds 0,1,2] [--towns town01,town02]
+        [--set trajectories.yaw_deg=[-6,6]]
+
+Needs WORK from `scripts/dashcam_results.py` (the recording WORK/rec, the dataset's work
+folder WORK/dashcam.zarr.work with its poses and self-supervised depth network). Then:
+1. `cloudaug generate` the dash-cam drive again into WORK/closed_loop.zarr with the same
+   settings plus `--set` ones, reusing the work folder (no SfM or depth training again);
+2. `cloudaug train --profile fast` one PointNet per seed (15 epochs, patience 15);
+3. `cloudaug sim eval MODEL --camera dashcam --depth selfsup` on every unseen start of each
+   town: the policy gets distorted frames with hood, exposure drift, noise and blur at 30 fps
+   and undistorts them with the lens the dataset estimated.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+CLI = [sys.executable, "-m", "cloudaug.cli"]
+
+
+def run(cmd: list[str], capture: bool = False) -> str:
+    print("+ cloudaug", " ".join(cmd[3:]), flush=True)
+    res = subprocess.run(cmd, check=True, text=True, stdout=subprocess.PIPE if capture else None)
+    return res.stdout if capture else ""
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--work", type=Path, required=True)
+    ap.add_argument("--seeds", default="0,1,2")
+    ap.add_argument("--towns", default="town01,town02")
+    ap.add_argument("--set", dest="sets", action="append", default=[], help="extra generate --set values")
+    a = ap.parse_args()
+    work, rec = a.work, a.work / "rec"
+    old = json.loads((ROOT / "docs" / "results" / "dashcam.json").read_text())["details"]["commands"]["generate"]
+    sets = [s.split("=", 1)[1].split(" ")[0] for s in old.split("--set ")[1:]] + a.sets
+    ds = work / "closed_loop.zarr"
+    gen = CLI + ["generate", str(rec / "drive.mp4"), "--out", str(ds), "--work", str(work / "dashcam.zarr.work"),
+                 "--fov", "100", "--size", "640x360", "--overwrite", "--quiet"] + [x for s in sets for x in ("--set", s)]
+    if not ds.exists():
+        run(gen)
+    depth_model = work / "dashcam.zarr.work" / "depth" / "depth_model.pt"
+    cmds = {"generate": " ".join(["cloudaug"] + gen[3:])}
+    out: dict = {"dataset": str(ds), "sets": sets, "seeds": [int(s) for s in a.seeds.split(",")], "towns": {}}
+    models = []
+    for seed in out["seeds"]:
+        model = work / f"closed_loop-seed{seed}.pt"
+        train = CLI + ["train", str(ds), "--out", str(model), "--profile", "fast", "--epochs", "15",
+                       "--patience", "15", "--seed", str(seed), "--quiet"]
+        cmds["train"] = " ".join(["cloudaug"] + train[3:])
+        if not model.exists():
+            run(train)
+        models.append(model)
+    from cloudaug.stats import bootstrap_summary
+    for town in a.towns.split(","):
+        per_seed = []
+        for model in models:
+            f = model.with_suffix(f".{town}.json")
+            ev = CLI + ["sim", "eval", str(model), "--town", town, "--camera", "dashcam", "--dashcam-config",
+                        str(work / "dashcam.yaml"), "--depth", "selfsup", "--depth-model", str(depth_model), "--json"]
+            cmds["eval"] = " ".join(["cloudaug"] + ev[3:])
+            if not f.exists():
+                f.write_text(run(ev, capture=True))
+            per_seed.append([e["ratio_on_lane"] for e in json.loads(f.read_text())["episodes"]])
+        out["towns"][town] = bootstrap_summary(np.array(per_seed))
+        print(town, out["towns"][town]["mean"], out["towns"][town]["ci95"], flush=True)
+    out["commands"] = cmds
+    res = ROOT / "docs" / "results"
+    (res / "dashcam_closed_loop.json").write_text(json.dumps(out, indent=2) + "\n")
+    rows = "\n".join(f"| {t} | {x['mean']:.3f} [{x['ci95'][0]:.2f}, {x['ci95'][1]:.2f}] | "
+                     + " ".join(f"{v:.2f}" for v in x["starts"]) + " | " + " ".join(f"{v:.3f}" for v in x["seeds"])
+                     + " |" for t, x in out["towns"].items())
+    (res / "dashcam_closed_loop.md").write_text(f"""# Dash-cam closed loop (issue 16)
+
+Made by `OMP_NUM_THREADS=1 python scripts/dashcam_closed_loop.py --work {work} --seeds {a.seeds} --towns {a.towns}`
+{"".join(f" --set {s}" for s in a.sets)}, which ran:
+
+    {cmds['generate']}
+    {cmds['train']}        # one per seed
+    {cmds['eval']}         # per model and town
+
+The dataset is the one of `dashcam.md` (600 frames of 30-fps dash-cam video of town01, no
+intrinsics.json, self-calibrated lens, automatic hood mask, COLMAP poses, self-supervised
+depth), synthesised again with the settings above. The policy drives from dash-cam frames
+(distorted, hood, exposure drift, noise, motion blur, 30 fps) and undistorts them with the
+lens the dataset estimated; depth from the dataset's self-supervised network. Ratio on lane
+over every unseen start, mean over seeds and starts with the two-level bootstrap 95 % interval.
+
+| town | ratio on lane | per start (mean over seeds) | per seed |
+|---|---|---|---|
+{rows}
+""")
+
+
+if __name__ == "__main__":
+    main()
