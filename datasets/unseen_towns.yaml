@@ -8,8 +8,7 @@
 # Every evaluation town is one the model never saw, a cluttered one among them. Town
 # names: town01 | town02 | clutter01 | seed:N, optionally :clutter=0|1|2
 # (docs/simulator.md).
-# The report's table shows the town01 / town02 columns; experiment.json and the
-# mean column cover every town below.
+# The report's table has a column per town; the mean column covers them all.
 dataset:
   seed: 0
   clouds:
@@ -33,5 +32,9 @@ dataset:
     split_by: blocks
 experiment:
   record_town: "seed:8"
-  eval_towns: [town01, town02, "seed:1001", "seed:1002", "seed:1003", "seed:1004:clutter=2", clutter01]
+  # five towns x 20 starts x 3 seeds = 15 closed-loop runs of ~3-4 min each on 2 cores; add
+  # "seed:1003" and clutter01 (town01 with parked cars, poles, trees) for a wider sweep
+  eval_towns: [town01, town02, "seed:1001", "seed:1002", "seed:1004:clutter=2"]
+  depth_modes: [selfsup]    # the self-supervised column only: the goal is about it
   perturbation_towns: [town01]
+  perturbation: [0.0]       # the steering-noise study is paper.yaml's

@@ -43,7 +43,7 @@ def main() -> None:
     a = ap.parse_args()
     work, rec = a.work, a.work / "rec"
     old = json.loads((ROOT / "docs" / "results" / "dashcam.json").read_text())["details"]["commands"]["generate"]
-    sets = [s.split("=", 1)[1].split(" ")[0] for s in old.split("--set ")[1:]] + a.sets
+    sets = [s.split(" ")[0] for s in old.split("--set ")[1:]] + a.sets
     ds = work / "closed_loop.zarr"
     gen = CLI + ["generate", str(rec / "drive.mp4"), "--out", str(ds), "--work", str(work / "dashcam.zarr.work"),
                  "--fov", "100", "--size", "640x360", "--overwrite", "--quiet"] + [x for s in sets for x in ("--set", s)]
