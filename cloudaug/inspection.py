@@ -53,6 +53,9 @@ def summary(path) -> dict:
             nv = np.asarray(r["samples/n_valid"])[offsets == o]
             per_offset[f"{float(o):+.3f}"] = {"samples": int(len(nv)), "n_valid_mean": float(nv.mean()),
                                               "n_valid_min": int(nv.min())}
+        from cloudaug.viz.quality import bend_coverage
+        bends = (bend_coverage(np.asarray(r["samples/dx"]), offsets, np.asarray(r["samples/yaw"]), m.lookahead_m)
+                 if m.lookahead_m else None)
         return {
             "path": str(path),
             "format": r.format,
@@ -67,6 +70,7 @@ def summary(path) -> dict:
             "label": m.label,
             "labels": labels,
             "per_offset": per_offset,
+            "bend_coverage": bends,
             "split_stats": m.stats,
             "config": m.config,
             "config_hash": m.config_hash,
@@ -97,6 +101,14 @@ def format_summary(s: dict) -> str:
                      f"max {st['max']:9.3f}")
     lines.append("  n_valid per offset: " + ", ".join(
         f"{o}: {v['n_valid_mean']:.0f} (min {v['n_valid_min']})" for o, v in s["per_offset"].items()))
+    b = s.get("bend_coverage")
+    if b and b["reference_samples"]:
+        from cloudaug.viz.quality import BEND_SHARE
+        few = [side for side in ("left", "right") if b[side] < BEND_SHARE]
+        lines.append(f"  bends: {100 * b['left']:.0f} % of reference samples look into a left bend, "
+                     f"{100 * b['right']:.0f} % into a right one (|dx| > {b['threshold_m']:.2f} m)"
+                     + (f"; warning: few {' and '.join(few)} bends, a policy learns the bends its data shows"
+                        if few else ""))
     lines.append(f"  config hash {s['config_hash']}")
     lines.append(f"  input fingerprint {s['input_fingerprint']}")
     lines.append(f"  created {s['created']} with cloudaug {(s['versions'] or {}).get('cloudaug')}")

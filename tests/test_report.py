@@ -112,7 +112,11 @@ def test_sample_report_in_chromium(browser, sample_ds, tmp_path):
     html = write_report(sample_ds, tmp_path / "report.html")
     assert html.stat().st_size < 8e6
     page = check_page(browser, html, n_plots=3 + 2)                # 3 clouds, BEV, labels
-    assert page.locator("#verdict").get_attribute("class") == "banner ok"
+    # a sound build, but the sample's 50 frames turn 20 degrees left and never right: the one
+    # warning is that its data show no right bend
+    assert page.locator("#verdict").get_attribute("class") == "banner warn"
+    warned = page.locator("#quality tr.warn").all_inner_texts()
+    assert len(warned) == 1 and "right bend" in warned[0], warned
     thumbs = page.locator(".thumbs img")
     assert thumbs.count() == 6
     assert page.evaluate("[...document.querySelectorAll('.thumbs img')].every(i => i.naturalWidth == 320)")
@@ -207,6 +211,44 @@ def test_judge_thresholds():
                                                           "b": {"poses": {"registered_ratio": 0.5}}}}))
     assert [(c.scope, c.verdict) for c in per if c.name == "registered keyframes"] == [("a", "ok"), ("b", "bad")]
     assert quality.overall(per) == "bad"
+
+
+def _arc_drive(radii_and_lengths, step=0.5):
+    """Camera poses (x right, y down, z forward; world z up) along arcs of the given signed
+    radii (> 0 turns left, inf straight), each `length` metres long."""
+    x = y = yaw = 0.0
+    T = []
+    for radius, length in radii_and_lengths:
+        for _ in range(int(length / step)):
+            f = np.array([np.cos(yaw), np.sin(yaw), 0.0])
+            down = np.array([0.0, 0.0, -1.0])
+            M = np.eye(4)
+            M[:3, :3] = np.stack([np.cross(down, f), down, f], axis=1)
+            M[:3, 3] = (x, y, 1.5)
+            T.append(M)
+            x, y = x + step * np.cos(yaw), y + step * np.sin(yaw)
+            yaw += step / radius if np.isfinite(radius) else 0.0
+    return np.array(T)
+
+
+def test_bend_coverage_from_the_look_ahead_geometry():
+    """Reference labels of a drive along known arcs: a 40-m arc (tighter than 12 look-aheads
+    = 60 m) is a bend on its side, a 100-m arc is not; the drive without right bends warns."""
+    from cloudaug.labels import delta_x, lookahead_targets
+    L = 5.0
+    T = _arc_drive([(np.inf, 50), (40.0, 50), (np.inf, 50), (-100.0, 50), (np.inf, 10)])
+    tg = lookahead_targets(T, L)
+    idx = np.flatnonzero(tg.valid)
+    dx = np.array([delta_x(T[i], tg.position_w[i]) for i in idx])
+    cov = quality.bend_coverage(dx, np.zeros(len(dx)), None, L)
+    # left: the 50 m of the 40-m arc, less the look-ahead that reaches into the straight after it,
+    # plus the 5 m before it whose target already lies on it (in part)
+    assert 0.20 < cov["left"] < 0.27 and cov["right"] == 0.0
+    assert {c.name.split()[-2]: c.verdict for c in quality.coverage_checks(cov)} == {"left": "ok", "right": "warn"}
+    # heading-perturbed and shifted samples are not the drive's bends
+    cov2 = quality.bend_coverage(np.r_[dx, np.full(500, 3.0)], np.r_[np.zeros(len(dx)), np.full(500, 1.0)],
+                                 np.zeros(len(dx) + 500), L)
+    assert cov2 == cov
 
 
 def test_drive_frames_are_the_stored_frames(multi_ds, tmp_path):

@@ -13,6 +13,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numpy as np
+
 from cloudaug.shards.meta import DatasetMeta
 
 VERDICTS = ("ok", "warn", "bad", "info")
@@ -28,6 +30,12 @@ REPROJ_PX = 1.0                 # the pose pipeline warns above it (fixed intrin
 HEIGHT_DRIFT = 0.25             # the pose pipeline calls a model broken above it
 TWO_VIEW_MEDIAN_DEG = 0.5       # the pose pipeline calls a model suspect above these
 TWO_VIEW_BAD_RATIO = 0.2
+# Bend coverage: a policy learns the bends its data shows. The reference samples whose
+# look-ahead target lies beyond the Δx of an arc of radius 12 L (60 m for L = 5 m; κ = 2Δx/L²)
+# look into a bend. Measured (docs/results/levers.md): a town01 drive with 44 % left / 15 %
+# right drove 0.96 on lane; a seed:8 drive with 20 % / 0 % drove 0.42-0.69 on town01.
+BEND_RADIUS_LOOKAHEADS = 12.0
+BEND_SHARE = 0.10               # warn below this share of reference samples per side
 
 
 @dataclass
@@ -148,6 +156,28 @@ def _synthesis(scope: str, q: dict) -> list[Check]:
             out.append(Check(scope, "synthesis", f"frames dropped ({why.replace('_', ' ')})", str(k), "info",
                              "the drive's last look-ahead metres have no target"))
     return out
+
+
+def bend_coverage(dx: np.ndarray, offset: np.ndarray, yaw: np.ndarray | None, lookahead_m: float) -> dict:
+    """Shares of the reference samples (offset 0, no heading perturbation) that look into a
+    left and into a right bend (|Δx| beyond that of an arc of radius 12 look-aheads)."""
+    ref = (np.asarray(offset) == 0) & (np.asarray(yaw) == 0 if yaw is not None else True)
+    d = np.asarray(dx, np.float64)[ref]
+    t = lookahead_m / (2.0 * BEND_RADIUS_LOOKAHEADS)
+    n = len(d)
+    return {"reference_samples": n, "threshold_m": t,
+            "left": float((d < -t).mean()) if n else 0.0, "right": float((d > t).mean()) if n else 0.0}
+
+
+def coverage_checks(cov: dict) -> list[Check]:
+    """The bend coverage judged: each side warns below BEND_SHARE of the reference samples."""
+    if not cov["reference_samples"]:
+        return []
+    return [Check("dataset", "labels", f"reference samples looking into a {side} bend",
+                  f"{100 * cov[side]:.0f} %", "ok" if cov[side] >= BEND_SHARE else "warn",
+                  f">= {100 * BEND_SHARE:.0f} % (|dx| > {cov['threshold_m']:.2f} m: a policy learns the bends "
+                  "its data shows; add drives with such bends)")
+            for side in ("left", "right")]
 
 
 def judge(meta: DatasetMeta) -> list[Check]:

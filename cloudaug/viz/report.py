@@ -75,6 +75,7 @@ class _View:
         self.attrs = r.attrs
         self.meta: DatasetMeta = r.meta
         self.offset = np.asarray(r["samples/offset"], np.float64)
+        self.yaw = np.asarray(r["samples/yaw"], np.float64)          # zeros without heading perturbations
         self.dx = np.asarray(r["samples/dx"], np.float64)
         self.steer = np.asarray(r["samples/steer"], np.float64)
         self.n_valid = np.asarray(r["samples/n_valid"], np.int64)
@@ -395,6 +396,8 @@ def write_report(path, out, limits: Limits | None = None) -> Path:
         if v.S == 0:
             raise CloudaugError(f"{path}: dataset has no samples to report on")
         checks = quality.judge(v.meta)
+        if v.lookahead:
+            checks += quality.coverage_checks(quality.bend_coverage(v.dx, v.offset, v.yaw, v.lookahead))
         sections, figs = [], []
         for sid, title, fn in (("clouds", "Clouds in 3D", lambda: _cloud_section(v, lim)),
                                ("bev", "Trajectories (BEV)", lambda: _bev_section(v, lim)),

@@ -1,0 +1,61 @@
+#!/usr/bin/env python
+"""Closed-loop ratio on lane of several trained models (one per training seed) with the
+expert and straight drivers beside them, on any towns and traffic, with bootstrap intervals.
+
+    python scripts/eval_models.py --models experiment_cache/models/ours-selfsup-*.pt \
+        --depth-model experiment_cache/work/train-*/depth/depth_model.pt \
+        --towns town01,town02 --traffic 10 --json docs/results/traffic_closed_loop.json
+
+Every model drives every unseen start of each town (`cloudaug.sim.evaluate`, self-supervised
+depth); the summary is the two-level bootstrap over models (seeds) and starts
+(`cloudaug/stats.py`). The expert (pure pursuit of the route with its true pose) and
+`straight` show what the towns and the traffic allow: with traffic a lateral controller
+cannot brake, so collisions with cars ahead bound every policy, the expert's too.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import numpy as np
+
+from cloudaug.model import load_policy
+from cloudaug.sim import evaluate
+from cloudaug.stats import bootstrap_summary
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--models", type=Path, nargs="+", required=True)
+    ap.add_argument("--depth-model", type=Path, required=True)
+    ap.add_argument("--towns", default="town01,town02")
+    ap.add_argument("--traffic", type=int, default=0)
+    ap.add_argument("--frames", type=int, default=135)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--json", type=Path, default=None)
+    a = ap.parse_args()
+    out: dict = {"models": [str(m) for m in a.models], "depth_model": str(a.depth_model), "traffic": a.traffic,
+                 "frames": a.frames, "seed": a.seed, "towns": {}}
+    for town in a.towns.split(","):
+        res: dict = {}
+        for name in ("expert", "straight"):
+            r = evaluate(name, town=town, frames=a.frames, seed=a.seed, traffic=a.traffic, keep_paths=False)
+            res[name] = {"mean": r["ratio_on_lane"], "collisions": sum(e["collision"] for e in r["episodes"])}
+        runs = []
+        for m in a.models:
+            policy = load_policy(m, depth="selfsup", depth_model=a.depth_model, seed=a.seed)
+            runs.append(evaluate(policy, town=town, frames=a.frames, seed=a.seed, traffic=a.traffic,
+                                 keep_paths=False)["episodes"])
+        res["models"] = {**bootstrap_summary(np.array([[e["ratio_on_lane"] for e in r] for r in runs])),
+                         "collisions": [sum(e["collision"] for e in r) for r in runs]}
+        out["towns"][town] = res
+        print(town, json.dumps({k: v["mean"] for k, v in res.items()}), flush=True)
+    text = json.dumps(out, indent=2)
+    if a.json:
+        a.json.write_text(text + "\n")
+    print(text)
+
+
+if __name__ == "__main__":
+    main()
