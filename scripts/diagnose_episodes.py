@@ -57,8 +57,11 @@ class DiagnosedPolicy:
         h = float(self.route.heading_at(s[0]))
         d = np.array([np.cos(h), np.sin(h)])
         heading = np.degrees(np.arctan2(fwd[0] * d[1] - fwd[1] * d[0], fwd @ d))
+        off = c - self.route.point_at(s[0])
+        # signed distance from the lane centre: its size from the full offset (a car that left
+        # the route along another road is far from it though its offset lies along its heading)
         return (float((self.route.point_at(s[0] + self.lookahead) - c) @ right),
-                float((c - self.route.point_at(s[0])) @ right), float(heading))
+                float(np.copysign(np.linalg.norm(off), off @ right)), float(heading))
 
     def _dx(self, depth, rgb) -> np.ndarray:
         p = self.policy
