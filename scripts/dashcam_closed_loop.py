@@ -1,6 +1,6 @@
 #!/usr/bin/env python
 """Issue 16, closed loop: a PointNet trained on the dash-cam dataset drives from dash-cam
-frames → docs/results/dashcam_closed_loop.{md,json}.
+frames → docs/results/dashcam_closed_loop.{md,json}, and `ratio_on_lane` in dashcam.json.
 
     python scripts/dashcam_closed_loop.py --work /tmp/dashcam [--seeds 0,1,2] [--towns town01,town02]
         [--set trajectories.yaw_deg=[-6,6]]
@@ -77,6 +77,18 @@ def main() -> None:
     out["commands"] = cmds
     res = ROOT / "docs" / "results"
     (res / "dashcam_closed_loop.json").write_text(json.dumps(out, indent=2) + "\n")
+    # dashcam.json's one figure: the mean over the towns' starts and seeds
+    dash = json.loads((res / "dashcam.json").read_text())
+    dash["ratio_on_lane"] = float(np.mean([x["mean"] for x in out["towns"].values()]))
+    dash["details"]["ratio_on_lane"] = {"towns": {t: x["mean"] for t, x in out["towns"].items()},
+                                        "seeds": out["seeds"], "from": "dashcam_closed_loop.json"}
+    (res / "dashcam.json").write_text(json.dumps(dash, indent=2, default=float) + "\n")
+    md = (res / "dashcam.md").read_text()
+    md = md.replace("| ratio_on_lane | not measured |", f"| ratio_on_lane | {dash['ratio_on_lane']:.3f} |")
+    md = md.replace("The ablation (each step off) and\nratio_on_lane were not run.",
+                    "The ablation (each step off) was not run. ratio_on_lane: mean over "
+                    f"{', '.join(out['towns'])} and seeds {a.seeds}, from `dashcam_closed_loop.md`.")
+    (res / "dashcam.md").write_text(md)
     rows = "\n".join(f"| {t} | {x['mean']:.3f} [{x['ci95'][0]:.2f}, {x['ci95'][1]:.2f}] | "
                      + " ".join(f"{v:.2f}" for v in x["starts"]) + " | " + " ".join(f"{v:.3f}" for v in x["seeds"])
                      + " |" for t, x in out["towns"].items())

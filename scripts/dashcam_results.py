@@ -12,7 +12,8 @@
    sample's points projected with the stored K onto the true hood (gt/hood_mask.png,
    undistorted with the estimated lens);
 4. writes the figures; what was not measured is null. ratio_on_lane (a PointNet trained on
-   the dataset, driven in the closed loop with the dash-cam camera) is not run here.
+   the dataset, driven in the closed loop with the dash-cam camera) is measured by
+   scripts/dashcam_closed_loop.py; a run of this script keeps its value.
 """
 from __future__ import annotations
 
@@ -108,7 +109,8 @@ def main() -> None:
         "ate_pct_of_path": q["poses"].get("ate_pct_of_path"),
         "depth_absrel": q["depth"].get("absrel"),
         "hood_points": hood_points(ds, rec, sc) if sc.get("lens") else None,
-        "ratio_on_lane": None,
+        # measured by scripts/dashcam_closed_loop.py, kept when this report is made again
+        "ratio_on_lane": json.loads(old.read_text()).get("ratio_on_lane") if old.is_file() else None,
     }
     extra = {"frames": a.frames, "size": [w, h], "generate_s": round(seconds, 1) if seconds else None, "commands": cmds,
              "self_calibration": {k: sc.get(k) for k in ("focal_px", "focal_guess_px", "k1", "k2", "k1_err", "k2_err",
