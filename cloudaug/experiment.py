@@ -63,6 +63,10 @@ class ExperimentProfile:
     record_town: str = "town01"                  # town of the training drives
     eval_towns: tuple[str, ...] = TOWNS          # any simulator town name: town01, clutter01, seed:N[:clutter=K]
     depth_modes: tuple[str, ...] = DEPTH_MODES   # which depth sources get datasets, models and evaluations
+    # routes of the training drives, one drive of record_frames each, in one dataset (e.g.
+    # [tour, tour_cw]: a loop in both directions, so the data hold bends of both signs);
+    # empty: one drive of the town's default recording route
+    record_routes: tuple[str, ...] = ()
 
 
 PROFILES = {
@@ -113,36 +117,45 @@ class Experiment:
         print(f"[experiment {stamp}] {msg}", flush=True)
 
     # -- stages -----------------------------------------------------------------
-    def record(self, name: str, noise: float) -> Path:
+    def record(self, name: str, noise: float) -> list[Path]:
+        """The training drives: one per route of record_routes (or the town's default one)."""
         from cloudaug.sim import record_drive
-        p = self.profile
         from cloudaug.sim.town import TOWNS_REVISION
-        # the key holds the town and the simulator's town revision, so a drive of an older
-        # town geometry is never reused
-        out = self.cache / "drives" / f"{name}-{_key(p.record_frames, noise, p.seed, p.record_town, TOWNS_REVISION)}"
-        if not (out / "gt" / "steer.txt").is_file():
-            self.say(f"recording {name} in {p.record_town} ({p.record_frames} frames, noise {noise})")
-            record_drive(out, town=p.record_town, frames=p.record_frames, seed=p.seed, noise=noise,
-                         overwrite=True, progress=self.progress)
-        return out
+        p = self.profile
+        drives = []
+        for route in p.record_routes or (None,):
+            # the key holds the town and the simulator's town revision, so a drive of an older
+            # town geometry is never reused
+            key = _key(p.record_frames, noise, p.seed, p.record_town, TOWNS_REVISION, *([route] if route else []))
+            out = self.cache / "drives" / f"{name}{'-' + route if route else ''}-{key}"
+            if not (out / "gt" / "steer.txt").is_file():
+                self.say(f"recording {name} in {p.record_town}{' on ' + route if route else ''} "
+                         f"({p.record_frames} frames, noise {noise})")
+                record_drive(out, town=p.record_town, frames=p.record_frames, seed=p.seed, noise=noise,
+                             route=route, overwrite=True, progress=self.progress)
+            drives.append(out)
+        return drives
 
-    def dataset(self, drive: Path, config: str, depth_mode: str) -> Path:
+    def dataset(self, drives: list[Path], config: str, depth_mode: str) -> Path:
         from cloudaug.pipeline import generate
         p = self.profile
+        # relative sources name each drive's own ground truth (pipeline.resolve_sources)
         values = {**self.dataset_values, **CONFIGS[config], "seed": p.seed, "clouds.num_points": p.num_points,
-                  "poses.source": str(drive / "gt" / "poses.txt") if p.poses == "gt" else "colmap",
-                  "depth.source": "selfsup" if depth_mode == "selfsup" else str(drive / "gt" / "depth"),
+                  "poses.source": "gt/poses.txt" if p.poses == "gt" else "colmap",
+                  "depth.source": "selfsup" if depth_mode == "selfsup" else "gt/depth",
                   "depth.profile": p.depth_profile}
         try:
             cfg = load_config(values=values)
         except ConfigError as e:
             raise CloudaugError(f"experiment config {config!r}: {e}") from None
-        out = self.cache / "datasets" / f"{config}-{depth_mode}-{cfg.hash()[:12]}.zarr"
+        names = [d.name for d in drives]
+        out = self.cache / "datasets" / f"{config}-{depth_mode}-{_key(cfg.hash(), names)}.zarr"
         if not out.exists():
             self.say(f"generating {config} / {depth_mode}")
             out.parent.mkdir(parents=True, exist_ok=True)
-            # one work folder per drive: poses and the depth network are shared by every config
-            generate(drive, out, cfg, work=self.cache / "work" / drive.name, progress=self.progress)
+            # one work folder per set of drives: poses and depth networks are shared by every config
+            work = self.cache / "work" / (names[0] if len(names) == 1 else f"drives-{_key(names)}")
+            generate(drives, out, cfg, work=work, progress=self.progress)
         return out
 
     def _model(self, name: str, key: str, what: str, train) -> Path:
@@ -164,11 +177,12 @@ class Experiment:
                                                       seed=seed, train_overrides=extra or None,
                                                       progress=self.progress, log=None))
 
-    def train_rgb(self, drive: Path, name: str, seed: int) -> Path:
+    def train_rgb(self, drives: list[Path], name: str, seed: int) -> Path:
         from cloudaug.model import train_rgb_baseline
         p = self.profile
-        return self._model(name, _key(drive.name, p.rgb_profile, seed), f"{name} (seed {seed})",
-                           lambda out: train_rgb_baseline(drive, out, profile=p.rgb_profile, seed=seed,
+        key = _key(drives[0].name if len(drives) == 1 else [d.name for d in drives], p.rgb_profile, seed)
+        return self._model(name, key, f"{name} (seed {seed})",
+                           lambda out: train_rgb_baseline(drives, out, profile=p.rgb_profile, seed=seed,
                                                           progress=self.progress, log=None))
 
     def evaluate(self, model: Path, depth_mode: str, town: str, noise: float = 0.0,
@@ -235,6 +249,16 @@ def run_experiment(config_file: str | Path | None = None, profile: str = "fast",
     as_fields: dict[str, Any] = {k: tuple(v) if isinstance(v, list) else v for k, v in overrides.items()}
     prof = dataclasses.replace(prof, **as_fields)
     prof = _check_towns(prof)
+    if isinstance(prof.record_routes, str):
+        raise CloudaugError(f"experiment setting record_routes: expected a list of route names, got {prof.record_routes!r}")
+    if prof.record_routes:
+        from cloudaug.sim.town import build_town
+        town = build_town(prof.record_town)
+        for r in prof.record_routes:
+            try:
+                town.route(r)
+            except CloudaugError as e:
+                raise CloudaugError(f"experiment setting record_routes: {e}") from None
     if prof.train_overrides:
         from cloudaug.model.train import TrainConfig
         known = {f.name for f in dataclasses.fields(TrainConfig)}
@@ -254,7 +278,7 @@ def run_experiment(config_file: str | Path | None = None, profile: str = "fast",
     ex.cache.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
 
-    drive = ex.record("train", 0.0)
+    drives = ex.record("train", 0.0)
     seeds = tuple(int(x) for x in prof.train_seeds)
     if not seeds or len(set(seeds)) != len(seeds):
         raise CloudaugError(f"experiment setting train_seeds: expected distinct seeds, got {list(prof.train_seeds)}")
@@ -264,11 +288,11 @@ def run_experiment(config_file: str | Path | None = None, profile: str = "fast",
     modes = tuple(m for m in DEPTH_MODES if m in prof.depth_modes)
     for mode in modes:
         for c in chosen:
-            ds = ex.dataset(drive, c, mode)
+            ds = ex.dataset(drives, c, mode)
             if mode == "selfsup" and depth_model is None:
                 depth_model = _depth_model_of(ds)
             models[(c, mode)] = [ex.train(ds, f"{c}-{mode}", s) for s in seeds]
-    rgb_drives = {"supervised_rgb": drive}
+    rgb_drives = {"supervised_rgb": drives}
     if "supervised_rgb_noise_injection" in rgb_chosen:
         rgb_drives["supervised_rgb_noise_injection"] = ex.record("train_noise", prof.noise_injection)
     for c in rgb_chosen:

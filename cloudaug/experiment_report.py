@@ -70,6 +70,15 @@ def _plot_paths(ex, pairs: list[tuple[str, Path, str]], town: str, out: Path, de
     plt.close(fig)
 
 
+def _drives_text(settings: dict) -> str:
+    """Which drives the models learnt from, e.g. "town01, one drive of 300 frames (its default route)"."""
+    routes = settings.get("record_routes") or []
+    town, n = settings.get("record_town", "town01"), settings.get("record_frames")
+    if not routes:
+        return f"{town}, one drive of {n} frames (the town's default recording route)"
+    return f"{town}, {len(routes)} drives of {n} frames each, on {', '.join(routes)}"
+
+
 def _episodes_text(result: dict) -> str:
     """'8 in town01, 7 in town02': how many evaluation starts "every start" means."""
     from cloudaug.sim import build_town
@@ -174,6 +183,7 @@ Made by `{result['command']}` (profile `{result['profile']}`: {s.get('note', '')
 overrides of the profile, from the config file and --set: {json.dumps(result.get('profile_overrides') or {})}),
 cloudaug {result['cloudaug_version']}, seed {result['seed']}, wall time {result['wall_time_s'] / 60:.1f} min
 on {result['machine']}. The numbers in `experiment.json` are the same.
+Training data: {_drives_text(s)}.
 
 Ratio on lane (fraction of frames whose whole footprint is inside any lane of the town in
 its legal direction, or a junction area; a collision ends the episode) over the unseen evaluation starts of each town

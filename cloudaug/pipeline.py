@@ -36,11 +36,14 @@ from cloudaug.labels import delta_x_for_offsets, lookahead_targets, steering_fro
 def input_fingerprint(path: Path, calibration: str | None = None) -> str:
     """sha256 over the input's files (frames or video, calibration, timestamps, poses), as
     its input layout lists them; `calibration` is the frames.calibration setting."""
-    from cloudaug.io.layouts import layout_of
+    from cloudaug.io.layouts import calibration_files, layout_of
     path = Path(path)
     layout = layout_of(path)
+    files = layout.files(path) if layout is not None else [path]
+    if calibration:        # the named file, which the layout (looking by name) may not list
+        files += calibration_files(path if path.is_dir() else path.parent, calibration, listed=files)
     h = hashlib.sha256()
-    for f in (layout.files(path, calibration) if layout is not None else [path]):
+    for f in files:
         h.update(f.name.encode())
         with open(f, "rb") as fh:
             for block in iter(lambda: fh.read(1 << 20), b""):

@@ -2,9 +2,14 @@
 # (cloudaug experiment --config datasets/unseen_towns.yaml).
 # dataset: the generate config every configuration starts from (as in paper.yaml).
 # experiment: overrides of the profile (cloudaug/experiment.py: ExperimentProfile).
-# The training drives are the default recording of the generated town seed:8: its tour
-# (the loop plus both branches) from 30 m before its first junction turn, so the data
-# pass junctions straight on, turn into a branch and approach a T-junction from the stem.
+# The training drives are two recordings of the generated town seed:8, 300 frames each: its
+# tour (the loop counter-clockwise, turning into each branch) and tour_cw (the same clockwise),
+# each from 30 m before its first junction turn. One direction alone holds bends of one sign
+# only (a 300-frame tour: 20 % of the labels in left bends, none in right ones), and its
+# models kept 0.42-0.69 of town01's frames on lane (docs/results/levers.md), whose
+# evaluation route (loop_cw) bends mostly right;
+# with both, the data pass junctions straight on, turn into a branch, approach a T-junction
+# from the stem and take bends of both signs.
 # Every evaluation town is one the model never saw, a cluttered one among them. Town
 # names: town01 | town02 | clutter01 | seed:N, optionally :clutter=0|1|2
 # (docs/simulator.md).
@@ -32,6 +37,7 @@ dataset:
     split_by: blocks
 experiment:
   record_town: "seed:8"
+  record_routes: [tour, tour_cw]
   # five towns x 20 starts x 3 seeds = 15 closed-loop runs of ~3-4 min each on 2 cores; add
   # "seed:1003" and clutter01 (town01 with parked cars, poles, trees) for a wider sweep
   eval_towns: [town01, town02, "seed:1001", "seed:1002", "seed:1004:clutter=2"]

@@ -103,3 +103,40 @@ def test_depth_modes_are_checked_and_the_reading_covers_only_those_run(tmp_path)
            "versus_ours": {}}
     lines = reading(res)
     assert len(lines) == 1 and lines[0].startswith("Ours with self-supervised depth") and "is met" in lines[0]
+
+
+def test_record_routes_give_one_drive_per_route(tmp_path):
+    import dataclasses
+
+    import numpy as np
+
+    from cloudaug.experiment import Experiment
+    prof = dataclasses.replace(PROFILES["fast"], record_frames=3, record_routes=("loop_ccw", "loop_cw"))
+    drives = Experiment(prof, {}, tmp_path, progress=False).record("train", 0.0)
+    assert [json.loads((d / "gt" / "sim.json").read_text())["route"] for d in drives] == ["loop_ccw", "loop_cw"]
+    a, b = (np.loadtxt(d / "gt" / "poses.txt").reshape(-1, 3, 4) for d in drives)
+    # each lane is driven in its own direction: the camera's forward axes (z) differ
+    assert not np.allclose(a[0, :, 2], b[0, :, 2], atol=1e-3)
+    one = Experiment(dataclasses.replace(prof, record_routes=()), {}, tmp_path, progress=False).record("train", 0.0)
+    assert len(one) == 1 and json.loads((one[0] / "gt" / "sim.json").read_text())["route"] == "loop_ccw"
+    for bad, match in (("tour", "list of route names"), (["loop_ccw", "figure8"], "unknown route 'figure8'")):
+        with pytest.raises(CloudaugError, match=f"record_routes: .*{match}"):
+            run_experiment(None, "fast", tmp_path / "cache", tmp_path / "res", progress=False,
+                           profile_overrides={"record_routes": bad})
+
+
+def test_several_drives_reuse_the_first_drives_depth_network():
+    one = {"depth": {"model_path": "/w/a/depth.pt", "scale_applied": True, "scale_factor": 1.5}}
+    two = {"depth": {"model_path": "/w/b/depth.pt", "scale_applied": True, "scale_factor": 0.7}}
+    several = _meta({"poses": {}, "per_sequence": {"a": one, "b": two}})
+    assert str(several.depth_model_path) == "/w/a/depth.pt" and several.depth_scale_applied == 1.5
+    single = _meta(two)
+    assert str(single.depth_model_path) == "/w/b/depth.pt" and single.depth_scale_applied == 0.7
+    assert _meta({"poses": {}}).depth_model_path is None
+
+
+def _meta(quality):
+    from cloudaug.shards.meta import DatasetMeta
+    return DatasetMeta(path="", schema_version=(1, 0), config={}, config_hash=None, input_fingerprint=None,
+                       content_hash=None, metadata_hash=None, label={}, quality=quality, counts={}, splits={},
+                       stats={}, storage={}, arrays={}, sequence_names=[], inputs=[], skipped=[])

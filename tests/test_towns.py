@@ -115,7 +115,10 @@ def test_experiment_accepts_seed_towns_and_rejects_bad_names(tmp_path):
     _, over = load_experiment_file("datasets/unseen_towns.yaml")
     prof = _check_towns(dataclasses.replace(PROFILES["fast"], **{k: tuple(v) if isinstance(v, list) else v
                                                                  for k, v in over.items()}))
-    assert "seed:1001" in prof.eval_towns and "town01:clutter=2" in prof.eval_towns
+    assert "seed:1001" in prof.eval_towns and "seed:1004:clutter=2" in prof.eval_towns
+    assert prof.record_routes == ("tour", "tour_cw")
+    named = _check_towns(dataclasses.replace(PROFILES["fast"], eval_towns=("clutter01", "seed:3:clutter=0")))
+    assert named.eval_towns == ("town01:clutter=2", "seed:3:clutter=0")
 
 
 # ---- generated geometry -----------------------------------------------------------------

@@ -2,8 +2,8 @@
 same `Sequence`, looked up through `cloudaug.registry.INPUT_LAYOUTS`.
 
 A layout has `detect(path) -> bool` (is this a drive of mine?), `load(path, cfg) ->
-Sequence` and `files(path, calibration=None) -> list[Path]` (what the input fingerprint
-hashes; `calibration` is the frames.calibration setting). The first
+Sequence` and `files(path) -> list[Path]` (what the input fingerprint hashes, besides a
+calibration file the frames.calibration setting names). The first
 layout that detects a path reads it. A new layout (e.g. KITTI raw) is one module that
 calls `INPUT_LAYOUTS.register(name, Layout())`.
 """
@@ -25,8 +25,8 @@ class VideoFile:
     def load(self, path: Path, cfg):
         return load_video(path, cfg)
 
-    def files(self, path: Path, calibration: str | None = None) -> list[Path]:
-        return [path] + _calibration(path.parent, calibration)
+    def files(self, path: Path) -> list[Path]:
+        return [path] + calibration_files(path.parent)
 
 
 class FrameFolder:
@@ -39,12 +39,12 @@ class FrameFolder:
     def load(self, path: Path, cfg):
         return load_folder(path, cfg)
 
-    def files(self, path: Path, calibration: str | None = None) -> list[Path]:
+    def files(self, path: Path) -> list[Path]:
         beside = [path / n for n in ("intrinsics.json", "timestamps.txt", "poses.txt") if (path / n).is_file()]
-        return list_frame_files(frames_folder(path)) + beside + _calibration(path, calibration, listed=beside)
+        return list_frame_files(frames_folder(path)) + beside + calibration_files(path, listed=beside)
 
 
-def _calibration(root: Path, named: str | None = None, listed: list[Path] = []) -> list[Path]:
+def calibration_files(root: Path, named: str | None = None, listed: list[Path] = []) -> list[Path]:
     """The drive's calibration file (io/frames.calibration_file: `named`, the frames.calibration
     setting, else the first of CALIBRATION_FILES beside the frames) unless already listed."""
     try:
@@ -52,6 +52,9 @@ def _calibration(root: Path, named: str | None = None, listed: list[Path] = []) 
     except CloudaugError:
         return []
     return [f] if f is not None and f not in listed else []
+
+
+
 
 
 INPUT_LAYOUTS.register("video", VideoFile())

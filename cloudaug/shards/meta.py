@@ -105,7 +105,12 @@ class DatasetMeta:
 
     @property
     def depth_quality(self) -> dict:
+        """The depth stage's report; of several drives, each with a network of its own, the
+        first drive's (the network closed-loop inference reuses, and its scale)."""
         q = self.quality.get("depth")
+        if q is None:
+            first = next(iter((self.quality.get("per_sequence") or {}).values()), None)
+            q = first.get("depth") if isinstance(first, dict) else None
         return q if isinstance(q, dict) else {}
 
     @property
