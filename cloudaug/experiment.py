@@ -253,10 +253,10 @@ def run_experiment(config_file: str | Path | None = None, profile: str = "fast",
         raise CloudaugError(f"experiment setting record_routes: expected a list of route names, got {prof.record_routes!r}")
     if prof.record_routes:
         from cloudaug.sim.town import build_town
-        town = build_town(prof.record_town)
+        record_town = build_town(prof.record_town)
         for r in prof.record_routes:
             try:
-                town.route(r)
+                record_town.route(r)
             except CloudaugError as e:
                 raise CloudaugError(f"experiment setting record_routes: {e}") from None
     if prof.train_overrides:
