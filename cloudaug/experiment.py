@@ -169,9 +169,15 @@ class Experiment:
 
     def train(self, dataset: Path, name: str, seed: int) -> Path:
         from cloudaug.model import train_pointnet
+        from cloudaug.model.train import get_model_profile, override_schedule
         p = self.profile
         extra = dict(p.train_overrides or {})
-        key = _key(dataset.name, p.model_profile, p.epochs, seed, *([extra] if extra else []))
+        # the key holds the resolved network and training settings, so a changed profile
+        # default never reuses a model trained under the old one
+        prof = get_model_profile(p.model_profile)
+        tcfg = dataclasses.replace(prof.train, seed=int(seed), **extra)
+        override_schedule(tcfg, p.epochs, None, None)
+        key = _key(dataset.name, dataclasses.asdict(prof.model), dataclasses.asdict(tcfg))
         return self._model(name, key, f"PointNet {name} (seed {seed})",
                            lambda out: train_pointnet(dataset, out, profile=p.model_profile, epochs=p.epochs,
                                                       seed=seed, train_overrides=extra or None,

@@ -140,3 +140,16 @@ def _meta(quality):
     return DatasetMeta(path="", schema_version=(1, 0), config={}, config_hash=None, input_fingerprint=None,
                        content_hash=None, metadata_hash=None, label={}, quality=quality, counts={}, splits={},
                        stats={}, storage={}, arrays={}, sequence_names=[], inputs=[], skipped=[])
+
+
+def test_model_cache_key_follows_the_resolved_training_settings(tmp_path, monkeypatch):
+    from cloudaug.experiment import Experiment
+    from cloudaug.model.train import MODEL_PROFILES
+    ex = Experiment(PROFILES["fast"], {}, tmp_path, progress=False)
+    monkeypatch.setattr(Experiment, "_model", lambda self, name, key, what, train: key)
+    ds = tmp_path / "d.zarr"
+    key = ex.train(ds, "ours", 0)
+    assert ex.train(ds, "ours", 0) == key and ex.train(ds, "ours", 1) != key
+    # a changed profile default (not an override) must not reuse the old model
+    monkeypatch.setattr(MODEL_PROFILES["fast"].train, "lr", MODEL_PROFILES["fast"].train.lr / 2)
+    assert ex.train(ds, "ours", 0) != key
