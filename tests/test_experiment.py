@@ -153,3 +153,16 @@ def test_model_cache_key_follows_the_resolved_training_settings(tmp_path, monkey
     # a changed profile default (not an override) must not reuse the old model
     monkeypatch.setattr(MODEL_PROFILES["fast"].train, "lr", MODEL_PROFILES["fast"].train.lr / 2)
     assert ex.train(ds, "ours", 0) != key
+
+
+def test_the_command_prints_the_depth_modes_that_ran(tmp_path, monkeypatch):
+    from click.testing import CliRunner
+
+    import cloudaug.experiment
+    from cloudaug.cli import main
+    x = {"mean": 0.5, "ci95": [0.4, 0.6], "starts": [0.5], "seeds": [0.5]}
+    monkeypatch.setattr(cloudaug.experiment, "run_experiment",
+                        lambda *a, **k: {"configs": {"ours": {"seed:3": {"selfsup": x}}}})
+    r = CliRunner().invoke(main, ["experiment", "--results", str(tmp_path), "--quiet"])
+    assert r.exit_code == 0, r.output
+    assert "per town, selfsup" in r.output and "seed:3: 0.500" in r.output

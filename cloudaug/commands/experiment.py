@@ -24,7 +24,9 @@ def experiment_cmd(config_file, profile, cache, results, only, settings, quiet):
 
     res = run_experiment(config_file, profile, cache, results, progress=not quiet, configs=list(only) or None,
                          profile_overrides=dict(parse_override(s) for s in settings))
+    modes = next((list(v) for towns in res["configs"].values() for v in towns.values()), [])
+    click.echo(f"{'ratio on lane':32s} per town, {' / '.join(modes)}")
     for c, towns in res["configs"].items():
-        click.echo(f"{c:32s} " + "  ".join(f"{t}: {v['selfsup']['mean']:.3f}/{v['gt_depth']['mean']:.3f}"
+        click.echo(f"{c:32s} " + "  ".join(f"{t}: " + "/".join(f"{x['mean']:.3f}" for x in v.values())
                                            for t, v in towns.items()))
     click.echo(f"wrote {results / 'experiment.md'} and {results / 'experiment.json'}")
