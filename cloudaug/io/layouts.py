@@ -54,9 +54,6 @@ def calibration_files(root: Path, named: str | None = None, listed: list[Path] =
     return [f] if f is not None and f not in listed else []
 
 
-
-
-
 INPUT_LAYOUTS.register("video", VideoFile())
 INPUT_LAYOUTS.register("frames", FrameFolder())
 
