@@ -169,15 +169,13 @@ class Experiment:
 
     def train(self, dataset: Path, name: str, seed: int) -> Path:
         from cloudaug.model import train_pointnet
-        from cloudaug.model.train import get_model_profile, override_schedule
+        from cloudaug.model.train import resolve_profile
         p = self.profile
         extra = dict(p.train_overrides or {})
         # the key holds the resolved network and training settings, so a changed profile
         # default never reuses a model trained under the old one
-        prof = get_model_profile(p.model_profile)
-        tcfg = dataclasses.replace(prof.train, seed=int(seed), **extra)
-        override_schedule(tcfg, p.epochs, None, None)
-        key = _key(dataset.name, dataclasses.asdict(prof.model), dataclasses.asdict(tcfg))
+        mcfg, tcfg = resolve_profile(p.model_profile, seed, p.epochs, train_overrides=extra)
+        key = _key(dataset.name, dataclasses.asdict(mcfg), dataclasses.asdict(tcfg))
         return self._model(name, key, f"PointNet {name} (seed {seed})",
                            lambda out: train_pointnet(dataset, out, profile=p.model_profile, epochs=p.epochs,
                                                       seed=seed, train_overrides=extra or None,
@@ -186,8 +184,7 @@ class Experiment:
     def train_rgb(self, drives: list[Path], name: str, seed: int) -> Path:
         from cloudaug.model import train_rgb_baseline
         p = self.profile
-        key = _key(drives[0].name if len(drives) == 1 else [d.name for d in drives], p.rgb_profile, seed)
-        return self._model(name, key, f"{name} (seed {seed})",
+        return self._model(name, _key([d.name for d in drives], p.rgb_profile, seed), f"{name} (seed {seed})",
                            lambda out: train_rgb_baseline(drives, out, profile=p.rgb_profile, seed=seed,
                                                           progress=self.progress, log=None))
 

@@ -268,6 +268,17 @@ def override_schedule(tcfg, epochs: int | None, batch_size: int | None, lr: floa
         tcfg.lr = float(lr)
 
 
+def resolve_profile(profile: str, seed: int = 0, epochs: int | None = None, batch_size: int | None = None,
+                    lr: float | None = None, model_overrides: dict | None = None,
+                    train_overrides: dict | None = None) -> tuple[PointNetConfig, TrainConfig]:
+    """The network and training settings `train_pointnet` uses: the profile's, then the overrides."""
+    prof = get_model_profile(profile)
+    mcfg = dataclasses.replace(prof.model, **(model_overrides or {}))
+    tcfg = dataclasses.replace(prof.train, seed=int(seed), **(train_overrides or {}))
+    override_schedule(tcfg, epochs, batch_size, lr)
+    return mcfg, tcfg
+
+
 def train_pointnet(
     dataset: str | Path | Dataset,
     out: str | Path,
@@ -298,10 +309,7 @@ def train_pointnet(
     """
     from tqdm import tqdm
 
-    prof = get_model_profile(profile)
-    mcfg = dataclasses.replace(prof.model, **(model_overrides or {}))
-    tcfg = dataclasses.replace(prof.train, seed=int(seed), **(train_overrides or {}))
-    override_schedule(tcfg, epochs, batch_size, lr)
+    mcfg, tcfg = resolve_profile(profile, seed, epochs, batch_size, lr, model_overrides, train_overrides)
     if tcfg.epochs < 1 or tcfg.batch_size < 1 or tcfg.lr <= 0:
         raise CloudaugError("epochs and batch size must be >= 1 and the learning rate > 0")
 
@@ -416,7 +424,7 @@ def train_pointnet(
     def on_best(state: dict, history: list[dict]) -> None:
         save_checkpoint(out, payload(state, {"best_epoch": history[-1]["epoch"], "history": history, "partial": True}))
 
-    say(f"train: profile {profile} ({prof.note}); {_size(train_ds)} train / "
+    say(f"train: profile {profile} ({MODEL_PROFILES[profile].note}); {_size(train_ds)} train / "
         f"{_size(val_ds) if val_ds is not None else 0} val samples, {tcfg.num_points} points, "
         f"batch {bs}, {tcfg.epochs} epochs, bf16 {'on' if tcfg.bf16 else 'off'}, output bound ±{mcfg.out_scale:g} m")
     res = fit(model, tcfg.epochs, tcfg.patience, train_epoch, validate if val_loader is not None else None,
