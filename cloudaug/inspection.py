@@ -103,8 +103,8 @@ def format_summary(s: dict) -> str:
         f"{o}: {v['n_valid_mean']:.0f} (min {v['n_valid_min']})" for o, v in s["per_offset"].items()))
     b = s.get("bend_coverage")
     if b and b["reference_samples"]:
-        from cloudaug.viz.quality import BEND_SHARE
-        few = [side for side in ("left", "right") if b[side] < BEND_SHARE]
+        from cloudaug.viz.quality import sparse_bend_sides
+        few = sparse_bend_sides(b)                   # the report's rule
         lines.append(f"  bends: {100 * b['left']:.0f} % of reference samples look into a left bend, "
                      f"{100 * b['right']:.0f} % into a right one (|dx| > {b['threshold_m']:.2f} m)"
                      + (f"; warning: few {' and '.join(few)} bends, a policy learns the bends its data shows"

@@ -245,6 +245,7 @@ def test_bend_coverage_from_the_look_ahead_geometry():
     # plus the 5 m before it whose target already lies on it (in part)
     assert 0.20 < cov["left"] < 0.27 and cov["right"] == 0.0
     assert {c.name.split()[-2]: c.verdict for c in quality.coverage_checks(cov)} == {"left": "ok", "right": "warn"}
+    assert quality.sparse_bend_sides(cov) == ["right"]          # what `cloudaug inspect` warns about
     # heading-perturbed and shifted samples are not the drive's bends
     cov2 = quality.bend_coverage(np.r_[dx, np.full(500, 3.0)], np.r_[np.zeros(len(dx)), np.full(500, 1.0)],
                                  np.zeros(len(dx) + 500), L)

@@ -169,12 +169,18 @@ def bend_coverage(dx: np.ndarray, offset: np.ndarray, yaw: np.ndarray | None, lo
             "left": float((d < -t).mean()) if n else 0.0, "right": float((d > t).mean()) if n else 0.0}
 
 
+def sparse_bend_sides(cov: dict) -> list[str]:
+    """The sides ("left", "right") with fewer than BEND_SHARE of the reference samples."""
+    return [side for side in ("left", "right") if cov["reference_samples"] and cov[side] < BEND_SHARE]
+
+
 def coverage_checks(cov: dict) -> list[Check]:
     """The bend coverage judged: each side warns below BEND_SHARE of the reference samples."""
     if not cov["reference_samples"]:
         return []
+    sparse = sparse_bend_sides(cov)
     return [Check("dataset", "labels", f"reference samples looking into a {side} bend",
-                  f"{100 * cov[side]:.0f} %", "ok" if cov[side] >= BEND_SHARE else "warn",
+                  f"{100 * cov[side]:.0f} %", "warn" if side in sparse else "ok",
                   f">= {100 * BEND_SHARE:.0f} % (|dx| > {cov['threshold_m']:.2f} m: a policy learns the bends "
                   "its data shows; add drives with such bends)")
             for side in ("left", "right")]
