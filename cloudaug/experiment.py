@@ -67,6 +67,11 @@ class ExperimentProfile:
     # [tour, tour_cw]: a loop in both directions, so the data hold bends of both signs);
     # empty: one drive of the town's default recording route
     record_routes: tuple[str, ...] = ()
+    # what the report's reading checks ours against: the seed mean over every town and start,
+    # and the floor for each start's mean over seeds (issue 12: 0.95 / 0.8 on the built-in
+    # towns; 0.9 mean on towns the training drive never saw)
+    goal_mean: float = 0.95
+    goal_min_start: float | None = 0.8
 
 
 PROFILES = {

@@ -92,7 +92,6 @@ def _cell(x: dict) -> str:
     return f"{x['mean']:.3f} [{lo:.2f}, {hi:.2f}]"
 
 
-GOAL_MEAN, GOAL_MIN_START = 0.95, 0.8      # issue 12: ours, self-supervised depth, every unseen start
 MODE_WORDS = {"selfsup": "self-supervised depth", "gt_depth": "true depth"}
 MODE_COLUMNS = {"selfsup": "selfsup", "gt_depth": "true depth"}
 
@@ -110,16 +109,20 @@ def reading(result: dict) -> list[str]:
     towns = list(next(iter(result["configs"].values())))
     ours = result["configs"].get("ours")
     modes = _modes(result)
+    settings = result.get("profile_settings", {})
+    goal_mean = settings.get("goal_mean", 0.95)
+    goal_floor = settings.get("goal_min_start", 0.8)
     if ours is not None:
         for mode in modes:
             word = MODE_WORDS[mode]
             m = result["mean_over_towns"]["ours"][mode]
+            # "starts" holds each start's mean over the training seeds (the goal is about the seed mean)
             worst = min((v, t, i) for t in towns for i, v in enumerate(ours[t][mode]["starts"]))
-            ok = m["mean"] >= GOAL_MEAN and worst[0] >= GOAL_MIN_START
+            ok = m["mean"] >= goal_mean and (goal_floor is None or worst[0] >= goal_floor)
+            goal = f"mean >= {goal_mean}" + (f", no start below {goal_floor}" if goal_floor is not None else "")
             out.append(f"Ours with {word}: mean {m['mean']:.3f} [{m['ci95'][0]:.2f}, {m['ci95'][1]:.2f}] over "
-                       f"{len(towns)} town(s); worst start {worst[0]:.2f} ({worst[1]} #{worst[2]}); the goal "
-                       f"(mean >= {GOAL_MEAN}, no start below {GOAL_MIN_START}) is "
-                       f"{'met' if ok else 'not met'}. Seed means: "
+                       f"{len(towns)} town(s); worst start (mean over seeds) {worst[0]:.2f} ({worst[1]} #{worst[2]}); "
+                       f"the goal ({goal}) is {'met' if ok else 'not met'}. Seed means: "
                        + "; ".join(f"{t} " + ", ".join(f"{x:.3f}" for x in ours[t][mode]["seeds"]) for t in towns)
                        + ".")
     for c, per_town in result.get("versus_ours", {}).items():

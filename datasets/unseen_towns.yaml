@@ -44,3 +44,5 @@ experiment:
   depth_modes: [selfsup]    # the self-supervised column only: the goal is about it
   perturbation_towns: [town01]
   perturbation: [0.0]       # the steering-noise study is paper.yaml's
+  goal_mean: 0.9            # issue 12's goal on towns the training drive never saw ...
+  goal_min_start: null      # ... on the mean: no per-start floor

@@ -90,6 +90,12 @@ def test_the_reading_checks_the_goal_on_the_mean_and_the_worst_start():
     assert "is met" in reading(res([1.0, 0.96, 0.95]))[0]
     assert "is not met" in reading(res([1.0, 1.0, 1.0, 0.79]))[0]        # mean 0.95, one start below 0.8
     assert "is not met" in reading(res([0.9, 0.9]))[0] and "town01 #0" in reading(res([0.9, 0.9]))[0]
+    # the config's own goal: an unseen-towns run asks a mean of 0.9 and sets no floor
+    unseen = {"profile_settings": {"goal_mean": 0.9, "goal_min_start": None}}
+    assert "is met" in reading({**res([1.0, 1.0, 0.5, 1.0, 1.0]), **unseen})[0]        # mean 0.9, one start at 0.5
+    assert "is not met" in reading(res([1.0, 1.0, 0.5, 1.0, 1.0]))[0]                   # the built-in towns goal
+    assert "is not met" in reading({**res([0.9, 0.89]), **unseen})[0]
+    assert "no start below" not in reading({**res([0.9, 0.9]), **unseen})[0]
 
 
 def test_depth_modes_are_checked_and_the_reading_covers_only_those_run(tmp_path):
