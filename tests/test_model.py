@@ -24,11 +24,14 @@ def _meta():
     return {"config": cfg.to_dict(), "config_hash": cfg.hash(), "camera": cam.to_dict()}
 
 
-def _train(tmp_path, name="m.pt", seed=0, epochs=4, **kw):
+SMALL = {"mlp": (32, 32, 64), "head": (32,)}
+
+
+def _train(tmp_path, name="m.pt", seed=0, epochs=4, train_extra=None, **kw):
     return train_pointnet(LaneClouds(96, seed=1), tmp_path / name, profile="fast", val=LaneClouds(32, seed=2),
                           meta=_meta(), epochs=epochs, batch_size=16, seed=seed, progress=False, log=None,
-                          model_overrides={"mlp": (32, 32, 64), "head": (32,)},
-                          train_overrides={"num_points": 128, "patience": 10, "lr": 3e-3}, **kw)
+                          model_overrides=SMALL,
+                          train_overrides={"num_points": 128, "patience": 10, "lr": 3e-3, **(train_extra or {})}, **kw)
 
 
 @pytest.fixture(scope="module")
@@ -112,6 +115,30 @@ def test_training_is_deterministic_for_a_seed(tmp_path):
     assert all(torch.equal(sa[k], sb[k]) for k in sa)
     assert not all(torch.equal(sa[k], sc[k]) for k in sa)
     assert a.metrics["val_loss"] == b.metrics["val_loss"]
+
+
+def test_weight_ema_is_what_validation_and_the_checkpoint_use(tmp_path):
+    """With a decay near 1 the average stays at the weights after the first optimiser step,
+    i.e. next to the initial net (one Adam step moves a weight by about the learning rate),
+    while the raw weights of the same run travel far: the checkpoint and the validated
+    net must be the average, and a moderate decay must still learn."""
+    from cloudaug.model.train import resolve_profile
+    mcfg, _ = resolve_profile("fast", seed=3, model_overrides=SMALL)
+    torch.manual_seed(3)
+    init = PointNet(mcfg).state_dict()
+    raw = _train(tmp_path, "raw.pt", seed=3, epochs=3)
+    frozen = _train(tmp_path, "frozen.pt", seed=3, epochs=3, train_extra={"ema_decay": 0.99999})
+
+    def moved(res):
+        sd = load_checkpoint(res.path)["state_dict"]
+        return max(float((sd[k] - init[k]).abs().max()) for k in init if k.endswith("weight"))
+    assert moved(frozen) < 0.005 < 0.02 < moved(raw)      # lr 3e-3: 18 steps against one
+    assert frozen.metrics["val_loss"] > 2 * raw.metrics["val_loss"]     # validated: the average, not the raw net
+    learnt = _train(tmp_path, "ema.pt", seed=3, epochs=6, train_extra={"ema_decay": 0.9})
+    var = float(np.var(-LaneClouds(32, seed=2).s))
+    assert learnt.metrics["val_loss"] < 0.3 * var
+    with pytest.raises(CloudaugError, match="ema_decay"):
+        _train(tmp_path, "bad.pt", epochs=1, train_extra={"ema_decay": 1.0})
 
 
 def test_checkpoint_of_another_kind_is_refused(tmp_path):

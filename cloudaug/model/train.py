@@ -48,6 +48,10 @@ class TrainConfig:
     scale_jitter: float = 0.0   # each cloud scaled by a factor uniform in [1 - j, 1 + j] (global depth scale error)
     depth_noise: float = 0.0    # each point moved along its ray by a factor 1 + N(0, sigma) (per-pixel depth error)
     feature_transform_weight: float = 0.001
+    # exponential moving average of the weights (and BatchNorm statistics) per optimiser
+    # step; validation, the best epoch and the checkpoint use the average (0 = off). It
+    # smooths the epoch-to-epoch jumps of one short drive's val loss
+    ema_decay: float = 0.0
     workers: int = 0            # DataLoader workers (0 = in-process; the CPU is usually shared)
     seed: int = 0
     device: str = "cpu"
@@ -312,6 +316,8 @@ def train_pointnet(
     mcfg, tcfg = resolve_profile(profile, seed, epochs, batch_size, lr, model_overrides, train_overrides)
     if tcfg.epochs < 1 or tcfg.batch_size < 1 or tcfg.lr <= 0:
         raise CloudaugError("epochs and batch size must be >= 1 and the learning rate > 0")
+    if not 0.0 <= tcfg.ema_decay < 1.0:
+        raise CloudaugError(f"ema_decay must be in [0, 1), got {tcfg.ema_decay}")
 
     if isinstance(dataset, (str, Path)):
         train_ds, val_ds, test_ds, file_meta = open_splits(dataset)
@@ -336,6 +342,11 @@ def train_pointnet(
     model.set_input_stats(mean, std)
     model = model.to(device)
     opt = torch.optim.Adam(model.parameters(), lr=tcfg.lr, weight_decay=tcfg.weight_decay)
+    ema = None
+    if tcfg.ema_decay > 0:
+        from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
+        ema = AveragedModel(model, multi_avg_fn=get_ema_multi_avg_fn(tcfg.ema_decay), use_buffers=True)
+    kept = ema.module if ema is not None else model    # the net validated, kept as best and saved
     if _size(train_ds) < 2:
         raise CloudaugError("need at least 2 training samples")
     batch_stats = "batch" in (mcfg.norm, mcfg.head_norm)  # BatchNorm needs >= 2 samples per batch
@@ -375,6 +386,7 @@ def train_pointnet(
     def train_epoch(epoch: int) -> dict:
         if sampler is not None:
             sampler.set_epoch(epoch)
+        model.train()                 # fit sets the kept net's mode; with EMA that is the average
         t0 = time.perf_counter()
         tot = 0.0
         seen = 0
@@ -402,6 +414,8 @@ def train_pointnet(
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
+            if ema is not None:
+                ema.update_parameters(model)
             tot += float(loss.detach()) * dx.numel()
             seen += dx.numel()
             bar.set_postfix(loss=f"{tot / max(seen, 1):.4f}")
@@ -412,7 +426,7 @@ def train_pointnet(
 
     def validate() -> dict:
         assert val_loader is not None                  # fit calls it only with a val split
-        v = evaluate_pointnet(model, val_loader, tcfg.num_points, alpha, tcfg.seed + 3, device, tcfg.bf16)
+        v = evaluate_pointnet(kept, val_loader, tcfg.num_points, alpha, tcfg.seed + 3, device, tcfg.bf16)
         return {"val_loss": v["loss"], "val_mae_m": v["mae_m"], "val_mae_steer_rad": v["mae_steer_rad"]}
 
     def fmt(rec: dict) -> str:
@@ -426,8 +440,9 @@ def train_pointnet(
 
     say(f"train: profile {profile} ({MODEL_PROFILES[profile].note}); {_size(train_ds)} train / "
         f"{_size(val_ds) if val_ds is not None else 0} val samples, {tcfg.num_points} points, "
-        f"batch {bs}, {tcfg.epochs} epochs, bf16 {'on' if tcfg.bf16 else 'off'}, output bound ±{mcfg.out_scale:g} m")
-    res = fit(model, tcfg.epochs, tcfg.patience, train_epoch, validate if val_loader is not None else None,
+        f"batch {bs}, {tcfg.epochs} epochs, bf16 {'on' if tcfg.bf16 else 'off'}, output bound ±{mcfg.out_scale:g} m"
+        + (f", weight EMA {tcfg.ema_decay:g}" if ema is not None else ""))
+    res = fit(kept, tcfg.epochs, tcfg.patience, train_epoch, validate if val_loader is not None else None,
               on_best=on_best, log=say, fmt=fmt)
     best, history = res.best, res.history
     metrics = {
@@ -443,15 +458,15 @@ def train_pointnet(
         "history": history,
     }
     if test_ds is not None:
-        t = evaluate_pointnet(model, DataLoader(test_ds, batch_size=eval_bs), tcfg.num_points, alpha, tcfg.seed + 4,
+        t = evaluate_pointnet(kept, DataLoader(test_ds, batch_size=eval_bs), tcfg.num_points, alpha, tcfg.seed + 4,
                               device, tcfg.bf16)
         metrics.update(test_loss=t["loss"], test_mae_m=t["mae_m"], test_mae_steer_rad=t["mae_steer_rad"],
                        test_samples=t["n"])
     metrics = {k: v for k, v in metrics.items() if v is not None}
     save_checkpoint(out, payload(res.best_state, metrics))
     say(f"saved {out} (best epoch {best['epoch']})")
-    model.eval()
-    return PointNetTrainResult(out, metrics, model)
+    kept.eval()
+    return PointNetTrainResult(out, metrics, kept)
 
 
 def load_pointnet(path: str | Path) -> tuple[PointNet, dict]:
