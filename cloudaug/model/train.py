@@ -16,7 +16,7 @@ import time
 from dataclasses import dataclass, field
 from collections.abc import Sized
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, cast
 
 import numpy as np
 import torch
@@ -346,7 +346,8 @@ def train_pointnet(
     if tcfg.ema_decay > 0:
         from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
         ema = AveragedModel(model, multi_avg_fn=get_ema_multi_avg_fn(tcfg.ema_decay), use_buffers=True)
-    kept = ema.module if ema is not None else model    # the net validated, kept as best and saved
+    # the net validated, kept as best and saved: the average's copy of the PointNet with EMA
+    kept: PointNet = cast(PointNet, ema.module) if ema is not None else model
     if _size(train_ds) < 2:
         raise CloudaugError("need at least 2 training samples")
     batch_stats = "batch" in (mcfg.norm, mcfg.head_norm)  # BatchNorm needs >= 2 samples per batch
