@@ -92,6 +92,16 @@ PROFILES = {
 }
 
 
+# TrainConfig fields added after models were cached: in a model's key only when not at
+# their default (the way config options declare `since=`), so those models stay valid
+TRAIN_FIELDS_ADDED_LATER = {"ema_decay": 0.0}
+
+
+def _settings_key(tcfg) -> dict:
+    return {k: v for k, v in dataclasses.asdict(tcfg).items()
+            if not (k in TRAIN_FIELDS_ADDED_LATER and v == TRAIN_FIELDS_ADDED_LATER[k])}
+
+
 def _key(*parts) -> str:
     return hashlib.sha256(json.dumps(parts, sort_keys=True, default=str).encode()).hexdigest()[:12]
 
@@ -180,7 +190,7 @@ class Experiment:
         # the key holds the resolved network and training settings, so a changed profile
         # default never reuses a model trained under the old one
         mcfg, tcfg = resolve_profile(p.model_profile, seed, p.epochs, train_overrides=extra)
-        key = _key(dataset.name, dataclasses.asdict(mcfg), dataclasses.asdict(tcfg))
+        key = _key(dataset.name, dataclasses.asdict(mcfg), _settings_key(tcfg))
         return self._model(name, key, f"PointNet {name} (seed {seed})",
                            lambda out: train_pointnet(dataset, out, profile=p.model_profile, epochs=p.epochs,
                                                       seed=seed, train_overrides=extra or None,

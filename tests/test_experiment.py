@@ -4,7 +4,7 @@ import pytest
 
 from cloudaug import CloudaugError
 from cloudaug.config import load_config
-from cloudaug.experiment import CONFIGS, PROFILES, RGB_CONFIGS, load_experiment_file, run_experiment
+from cloudaug.experiment import CONFIGS, PROFILES, RGB_CONFIGS, _key, load_experiment_file, run_experiment
 
 
 def test_every_ablation_changes_exactly_what_it_names():
@@ -159,6 +159,17 @@ def test_model_cache_key_follows_the_resolved_training_settings(tmp_path, monkey
     # a changed profile default (not an override) must not reuse the old model
     monkeypatch.setattr(MODEL_PROFILES["fast"].train, "lr", MODEL_PROFILES["fast"].train.lr / 2)
     assert ex.train(ds, "ours", 0) != key
+    monkeypatch.undo()
+    # a training field added later enters the key only when set: cached models stay valid
+    import dataclasses
+    tcfg = dataclasses.asdict(MODEL_PROFILES["fast"].train)
+    old_key = _key(ds.name, dataclasses.asdict(MODEL_PROFILES["fast"].model),
+                   {k: v for k, v in {**tcfg, "seed": 0, "epochs": 15, "patience": 15}.items() if k != "ema_decay"})
+    monkeypatch.setattr(Experiment, "_model", lambda self, name, key, what, train: key)
+    assert ex.train(ds, "ours", 0) == old_key
+    ema = Experiment(dataclasses.replace(PROFILES["fast"], train_overrides={"patience": 15, "ema_decay": 0.998}),
+                     {}, tmp_path, progress=False)
+    assert ema.train(ds, "ours", 0) != old_key
 
 
 def test_the_command_prints_the_depth_modes_that_ran(tmp_path, monkeypatch):
