@@ -13,6 +13,7 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
+import os
 import platform
 import time
 from dataclasses import dataclass, field
@@ -179,7 +180,15 @@ class Experiment:
         if not out.exists():
             self.say(f"training {what}")
             out.parent.mkdir(parents=True, exist_ok=True)
-            train(out)
+            # trainers write their best-so-far checkpoint as they go: train beside the cache
+            # entry and move it in when done, so a killed run leaves no partial model that a
+            # later run would take for the finished one
+            tmp = out.with_name(f"{out.stem}.tmp-{os.getpid()}.pt")
+            try:
+                train(tmp)
+                os.replace(tmp, out)
+            finally:
+                tmp.unlink(missing_ok=True)
         return out
 
     def train(self, dataset: Path, name: str, seed: int) -> Path:
@@ -220,7 +229,9 @@ class Experiment:
         res = evaluate(policy, town=town, episodes=p.episodes, frames=p.eval_frames, noise=noise, seed=p.seed)
         res["wall_s"] = time.perf_counter() - t0
         out.parent.mkdir(parents=True, exist_ok=True)
-        out.write_text(json.dumps(res))
+        tmp = out.with_name(f"{out.stem}.tmp-{os.getpid()}.json")
+        tmp.write_text(json.dumps(res))
+        os.replace(tmp, out)                  # a killed run leaves no torn cache entry
         return res
 
 

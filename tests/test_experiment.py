@@ -183,3 +183,21 @@ def test_the_command_prints_the_depth_modes_that_ran(tmp_path, monkeypatch):
     r = CliRunner().invoke(main, ["experiment", "--results", str(tmp_path), "--quiet"])
     assert r.exit_code == 0, r.output
     assert "per town, selfsup" in r.output and "seed:3: 0.500" in r.output
+
+
+def test_a_killed_training_leaves_no_cached_model(tmp_path):
+    """Trainers write best-so-far checkpoints as they go; one killed mid-way must not be
+    taken for the finished model by the next run."""
+    from cloudaug.experiment import Experiment
+    ex = Experiment(PROFILES["fast"], {}, tmp_path, progress=False)
+
+    def killed(out):
+        out.write_bytes(b"best so far")
+        raise KeyboardInterrupt
+    with pytest.raises(KeyboardInterrupt):
+        ex._model("ours", "k", "ours", killed)
+    assert not list((tmp_path / "models").iterdir())
+    calls = []
+    path = ex._model("ours", "k", "ours", lambda out: (calls.append(out), out.write_bytes(b"done")))
+    assert calls and path.read_bytes() == b"done" and path.name == "ours-k.pt"
+    assert ex._model("ours", "k", "ours", lambda out: calls.append(out)) == path and len(calls) == 1
