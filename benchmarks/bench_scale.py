@@ -1,9 +1,12 @@
-"""Three short drives, local vs Ray (2 workers): wall time, speedup, identical output.
+"""Several drives, local vs Ray (2 workers): wall time, speedup, identical output.
 
-Drives are recorded by the built-in simulator (or, with --analytic, made from the
-analytic scene of the tests, which needs no simulator). Poses and depth come from gt/, so
-the figure measures the executor over synthesis and writing.
-Run: .venv/bin/python benchmarks/bench_scale.py [--frames 60] [--repeats 3]
+By default the work that matters: 4 simulator drives x 300 frames with pycolmap poses
+(one SfM thread per task, so both executors build the same models) and depth from gt/.
+`--gt-poses` takes the poses from gt/ too (the figure then measures the executor over
+clouds, synthesis and writing only); `--analytic` makes the drives from the analytic
+scene of the tests, which needs no simulator.
+Run: .venv/bin/python benchmarks/bench_scale.py [--drives 4] [--frames 300] [--repeats 1]
+     .venv/bin/python benchmarks/bench_scale.py --gt-poses --drives 3 --frames 60 --repeats 3
 Prints JSON.
 
 `--long-drive N --window W` measures instead one N-frame simulator drive with pycolmap
@@ -30,14 +33,17 @@ from cloudaug.data import open_dataset
 from cloudaug.pipeline import generate
 
 
-def record(root: Path, frames: int, analytic: bool) -> None:
-    for i, town in enumerate(("town01", "town02", "town01")):
+TOWNS = ("town01", "town02", "seed:1001", "seed:1002")
+
+
+def record(root: Path, drives: int, frames: int, analytic: bool) -> None:
+    for i in range(drives):
         if analytic:
             from cloudaug.sim.analytic import make_drive
             make_drive(root / f"drive{i}", frames)
         else:
             from cloudaug.sim import record_drive
-            record_drive(root / f"drive{i}", town=town, frames=frames, seed=i)
+            record_drive(root / f"drive{i}", town=TOWNS[i % len(TOWNS)], frames=frames, seed=i)
 
 
 def identical(a: Path, b: Path) -> bool:
@@ -87,8 +93,10 @@ def long_drive(args) -> dict:
 
 def main() -> None:
     ap = argparse.ArgumentParser()
-    ap.add_argument("--frames", type=int, default=60)
-    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--drives", type=int, default=4)
+    ap.add_argument("--frames", type=int, default=300)
+    ap.add_argument("--repeats", type=int, default=1)
+    ap.add_argument("--gt-poses", action="store_true", help="poses from gt/ (no SfM)")
     ap.add_argument("--analytic", action="store_true")
     ap.add_argument("--long-drive", type=int, default=0, help="one drive of this many frames, SfM in windows")
     ap.add_argument("--window", type=int, default=100)
@@ -101,20 +109,29 @@ def main() -> None:
         return
     tmp = Path(tempfile.mkdtemp(prefix="bench_scale_"))
     try:
-        record(tmp / "fleet", args.frames, args.analytic)
-        cfg = load_config(values={"poses.source": "gt/poses.txt", "depth.source": "gt/depth"})
-        times = {"local": [], "ray": []}
+        import os
+        record(tmp / "fleet", args.drives, args.frames, args.analytic)
+        poses = ({"poses.source": "gt/poses.txt"} if args.gt_poses or args.analytic
+                 else {"poses.num_threads": args.sfm_threads})
+        cfg = load_config(values={**poses, "depth.source": "gt/depth"})
+        startup = ray_startup_s(2)
+        times: dict[str, list[float]] = {"local": [], "ray": []}
+        loads: dict[str, list] = {"local": [], "ray": []}
         for r in range(args.repeats):
             for ex in ("local", "ray"):
                 out = tmp / f"{ex}{r}.zarr"
+                l0 = os.getloadavg()[0]
                 t0 = time.perf_counter()
                 generate(tmp / "fleet", out, cfg, work=tmp / f"{ex}{r}.work", progress=False, executor=ex,
                          workers=2, batch_frames=16)
                 times[ex].append(time.perf_counter() - t0)
+                loads[ex].append([round(l0, 2), round(os.getloadavg()[0], 2)])
         local, ray_ = statistics.median(times["local"]), statistics.median(times["ray"])
         print(json.dumps({
-            "benchmark": "scale", "drives": 3, "frames_per_drive": args.frames, "workers": 2,
+            "benchmark": "scale", "drives": args.drives, "frames_per_drive": args.frames, "workers": 2,
+            "poses": "gt" if "poses.source" in poses else f"pycolmap ({args.sfm_threads} thread per task)",
             "local_s": round(local, 2), "ray_s": round(ray_, 2), "speedup": round(local / ray_, 3),
+            "ray_startup_s": round(startup, 1), "load_1min_before_after": loads,
             "identical": identical(tmp / "local0.zarr", tmp / "ray0.zarr"),
             "runs": {k: [round(t, 2) for t in v] for k, v in times.items()},
             "source": "analytic" if args.analytic else "simulator",
