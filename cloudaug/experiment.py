@@ -73,6 +73,10 @@ class ExperimentProfile:
     # towns; 0.9 mean on towns the training drive never saw)
     goal_mean: float = 0.95
     goal_min_start: float | None = 0.8
+    # moving vehicles in the training drives and in every closed-loop episode (sim --traffic);
+    # a collision with one ends the episode
+    record_traffic: int = 0
+    eval_traffic: int = 0
 
 
 PROFILES = {
@@ -142,13 +146,14 @@ class Experiment:
         for route in p.record_routes or (None,):
             # the key holds the town and the simulator's town revision, so a drive of an older
             # town geometry is never reused
-            key = _key(p.record_frames, noise, p.seed, p.record_town, TOWNS_REVISION, *([route] if route else []))
+            key = _key(p.record_frames, noise, p.seed, p.record_town, TOWNS_REVISION, *([route] if route else []),
+                       *([f"traffic={p.record_traffic}"] if p.record_traffic else []))
             out = self.cache / "drives" / f"{name}{'-' + route if route else ''}-{key}"
             if not (out / "gt" / "steer.txt").is_file():
                 self.say(f"recording {name} in {p.record_town}{' on ' + route if route else ''} "
-                         f"({p.record_frames} frames, noise {noise})")
+                         f"({p.record_frames} frames, noise {noise}, {p.record_traffic} vehicles)")
                 record_drive(out, town=p.record_town, frames=p.record_frames, seed=p.seed, noise=noise,
-                             route=route, overwrite=True, progress=self.progress)
+                             route=route, overwrite=True, progress=self.progress, traffic=p.record_traffic)
             drives.append(out)
         return drives
 
@@ -218,15 +223,17 @@ class Experiment:
         from cloudaug.sim import evaluate
         p = self.profile
         town_file = town.replace(":", "_").replace("=", "")          # seed:3:clutter=2 -> seed_3_clutter2
-        key = _key(p.episodes, p.eval_frames, p.seed)
+        key = _key(p.episodes, p.eval_frames, p.seed, *([f"traffic={p.eval_traffic}"] if p.eval_traffic else []))
         out = self.cache / "evals" / f"{model.stem}-{depth_mode}-{town_file}-{noise}-{key}.json"
         if out.exists():
             return json.loads(out.read_text())
-        self.say(f"evaluating {model.stem} on {town} ({depth_mode}, noise {noise})")
+        self.say(f"evaluating {model.stem} on {town} ({depth_mode}, noise {noise}"
+                 + (f", {p.eval_traffic} vehicles)" if p.eval_traffic else ")"))
         policy = load_policy(model, depth="gt" if depth_mode == "gt_depth" else "selfsup",
                              depth_model=depth_model, seed=p.seed)
         t0 = time.perf_counter()
-        res = evaluate(policy, town=town, episodes=p.episodes, frames=p.eval_frames, noise=noise, seed=p.seed)
+        res = evaluate(policy, town=town, episodes=p.episodes, frames=p.eval_frames, noise=noise, seed=p.seed,
+                       traffic=p.eval_traffic)
         res["wall_s"] = time.perf_counter() - t0
         out.parent.mkdir(parents=True, exist_ok=True)
         tmp = out.with_name(f"{out.stem}.tmp-{os.getpid()}.json")

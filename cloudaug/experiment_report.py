@@ -74,9 +74,10 @@ def _drives_text(settings: dict) -> str:
     """Which drives the models learnt from, e.g. "town01, one drive of 300 frames (its default route)"."""
     routes = settings.get("record_routes") or []
     town, n = settings.get("record_town", "town01"), settings.get("record_frames")
+    traffic = f", {settings['record_traffic']} moving vehicles" if settings.get("record_traffic") else ""
     if not routes:
-        return f"{town}, one drive of {n} frames (the town's default recording route)"
-    return f"{town}, {len(routes)} drives of {n} frames each, on {', '.join(routes)}"
+        return f"{town}, one drive of {n} frames (the town's default recording route){traffic}"
+    return f"{town}, {len(routes)} drives of {n} frames each, on {', '.join(routes)}{traffic}"
 
 
 def _episodes_text(result: dict) -> str:
@@ -180,6 +181,8 @@ def write_report(result: dict, ex, results_dir: Path, models: dict, depth_model)
             prow.append(f"| {LABELS.get(name, name)} | {town} | " + " | ".join(f"{v:.3f}" for v in curve.values()) + " |")
     s = result["profile_settings"]
     episodes = f"{s['episodes']} episodes" if s["episodes"] else f"one episode per start: {_episodes_text(result)}"
+    traffic_text = (f", {s['eval_traffic']} moving vehicles in every episode (touching one is a collision)"
+                    if s.get("eval_traffic") else "")
     text = f"""# The paper's experiment in the built-in simulator
 
 Made by `{result['command']}` (profile `{result['profile']}`: {s.get('note', '')};
@@ -190,7 +193,7 @@ Training data: {_drives_text(s)}.
 
 Ratio on lane (fraction of frames whose whole footprint is inside any lane of the town in
 its legal direction, or a junction area; a collision ends the episode) over the unseen evaluation starts of each town
-({episodes} x {s['eval_frames']} frames per town). "selfsup": the
+({episodes} x {s['eval_frames']} frames per town){traffic_text}. "selfsup": the
 datasets and the closed loop use depth from the self-supervised network trained on the
 training drive; "true depth": the simulator's depth. The RGB baselines use no depth, so
 they show one score under both.

@@ -201,3 +201,34 @@ def test_a_killed_training_leaves_no_cached_model(tmp_path):
     path = ex._model("ours", "k", "ours", lambda out: (calls.append(out), out.write_bytes(b"done")))
     assert calls and path.read_bytes() == b"done" and path.name == "ours-k.pt"
     assert ex._model("ours", "k", "ours", lambda out: calls.append(out)) == path and len(calls) == 1
+
+
+def test_traffic_reaches_the_recording_and_every_episode_and_keys_only_when_set(tmp_path, monkeypatch):
+    import dataclasses
+
+    import cloudaug.model
+    import cloudaug.sim
+    from cloudaug.experiment import Experiment
+    from cloudaug.sim.town import TOWNS_REVISION
+    calls = []
+
+    def record(out, **kw):
+        calls.append(("record", kw["traffic"]))
+        (out / "gt").mkdir(parents=True)
+        (out / "gt" / "steer.txt").write_text("0\n")
+    monkeypatch.setattr(cloudaug.sim, "record_drive", record)
+    monkeypatch.setattr(cloudaug.sim, "evaluate", lambda policy, **kw: calls.append(("eval", kw["traffic"])) or {})
+    monkeypatch.setattr(cloudaug.model, "load_policy", lambda *a, **k: None)
+    quiet = Experiment(PROFILES["fast"], {}, tmp_path, progress=False)
+    busy = Experiment(dataclasses.replace(PROFILES["fast"], record_traffic=10, eval_traffic=8), {}, tmp_path,
+                      progress=False)
+    d0, d1 = quiet.record("train", 0.0), busy.record("train", 0.0)
+    assert d0 != d1 and calls == [("record", 0), ("record", 10)]
+    # without traffic the keys are the ones the caches were made under (no traffic term)
+    assert d0[0].name == "train-" + _key(300, 0.0, 0, "town01", TOWNS_REVISION)
+    model = tmp_path / "m.pt"
+    quiet.evaluate(model, "selfsup", "town01")
+    busy.evaluate(model, "selfsup", "town01")
+    assert calls[2:] == [("eval", 0), ("eval", 8)]
+    assert len(list((tmp_path / "evals").iterdir())) == 2
+    assert (tmp_path / "evals" / f"m-selfsup-town01-0.0-{_key(None, 135, 0)}.json").is_file()
