@@ -1,0 +1,36 @@
+# Generalisation from a cluttered training drive to towns it never saw
+# (cloudaug experiment --config datasets/unseen_from_clutter01.yaml --only ours).
+# The dataset section is paper.yaml's; the training drive is 300 frames of clutter01: town01's
+# roads (bends of 10-25 m both ways) with parked cars in kerbside bays, poles, signs, fences
+# and trees. Models trained on the clutter-free town01 drive (unseen_from_town01.yaml) drove
+# into parked cars and roadside objects of the cluttered generated towns; this asks whether
+# a drive that has met such objects carries to every kind of town.
+dataset:
+  seed: 0
+  clouds:
+    max_depth: 20.0
+  trajectories:
+    num: 10
+    min_offset: -2.0
+    max_offset: 2.0
+    fill_in: missing
+    # heading perturbations (beyond the paper): each lateral sample also seen from a camera
+    # turned by -6 and +6 degrees, labelled by the same look-ahead geometry. A drifting car has
+    # a heading error too; on town01 they lifted ours from 0.88 to 0.95 (docs/results/levers.md)
+    yaw_deg: [-6, 6]
+  labels:
+    lookahead_m: 5.0
+    wheelbase_m: 2.5        # the simulator car's; alpha = 2 L / lookahead^2 (pure pursuit)
+    max_steer_rad: 0.6
+  output:
+    # held-out blocks over the whole drive: the last 10 % + 10 % of one 300-frame drive are one
+    # bend each, and early stopping on them picked near-constant models (docs/dataset_format.md)
+    split_by: blocks
+experiment:
+  record_town: clutter01
+  eval_towns: [town02, "seed:1001", "seed:1002", "seed:1003", "seed:1004:clutter=2"]
+  depth_modes: [selfsup]
+  perturbation_towns: ["seed:1001"]   # unused: no perturbation study
+  perturbation: [0.0]
+  goal_mean: 0.9            # issue 12's goal on towns the training drive never saw ...
+  goal_min_start: null      # ... on the mean: no per-start floor
