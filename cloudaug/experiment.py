@@ -130,6 +130,10 @@ class Experiment:
     cache: Path
     log: list = field(default_factory=list)
     progress: bool = True
+    # seconds each evaluation and PointNet training this run used took when it was computed,
+    # now or by an earlier run whose cache this one reuses (by cache file: each counted once)
+    eval_s: dict = field(default_factory=dict)
+    train_s: dict = field(default_factory=dict)
 
     def say(self, msg: str) -> None:
         stamp = time.strftime("%H:%M:%S")
@@ -205,10 +209,14 @@ class Experiment:
         # default never reuses a model trained under the old one
         mcfg, tcfg = resolve_profile(p.model_profile, seed, p.epochs, train_overrides=extra)
         key = _key(dataset.name, dataclasses.asdict(mcfg), _settings_key(tcfg))
-        return self._model(name, key, f"PointNet {name} (seed {seed})",
+        path = self._model(name, key, f"PointNet {name} (seed {seed})",
                            lambda out: train_pointnet(dataset, out, profile=p.model_profile, epochs=p.epochs,
                                                       seed=seed, train_overrides=extra or None,
                                                       progress=self.progress, log=None))
+        from cloudaug.model.checkpoint import load_checkpoint
+        history = load_checkpoint(path).get("metrics", {}).get("history", [])
+        self.train_s[path.name] = sum(float(h.get("seconds", 0.0)) for h in history)
+        return path
 
     def train_rgb(self, drives: list[Path], name: str, seed: int) -> Path:
         from cloudaug.model import train_rgb_baseline
@@ -226,7 +234,9 @@ class Experiment:
         key = _key(p.episodes, p.eval_frames, p.seed, *([f"traffic={p.eval_traffic}"] if p.eval_traffic else []))
         out = self.cache / "evals" / f"{model.stem}-{depth_mode}-{town_file}-{noise}-{key}.json"
         if out.exists():
-            return json.loads(out.read_text())
+            res = json.loads(out.read_text())
+            self.eval_s[out.name] = float(res.get("wall_s", 0.0))
+            return res
         self.say(f"evaluating {model.stem} on {town} ({depth_mode}, noise {noise}"
                  + (f", {p.eval_traffic} vehicles)" if p.eval_traffic else ")"))
         policy = load_policy(model, depth="gt" if depth_mode == "gt_depth" else "selfsup",
@@ -239,6 +249,7 @@ class Experiment:
         tmp = out.with_name(f"{out.stem}.tmp-{os.getpid()}.json")
         tmp.write_text(json.dumps(res))
         os.replace(tmp, out)                  # a killed run leaves no torn cache entry
+        self.eval_s[out.name] = res["wall_s"]
         return res
 
 
@@ -371,6 +382,8 @@ def run_experiment(config_file: str | Path | None = None, profile: str = "fast",
         "configs": table, "versus_ours": versus, "perturbation": perturbation,
         "mean_over_towns": mean_over_towns, "train_seeds": list(seeds),
         "wall_time_s": round(time.perf_counter() - t0, 1),
+        "compute_s": {"evaluation": round(sum(ex.eval_s.values()), 1),
+                      "pointnet_training": round(sum(ex.train_s.values()), 1)},
         "cloudaug_version": __version__, "machine": platform.platform(), "seed": prof.seed,
         "command": " ".join([f"cloudaug experiment --config {config_file} --profile {profile}"]
                             + [f"--set {k}={json.dumps(v, separators=(',', ':'))}"

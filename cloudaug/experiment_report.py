@@ -80,6 +80,16 @@ def _drives_text(settings: dict) -> str:
     return f"{town}, {len(routes)} drives of {n} frames each, on {', '.join(routes)}{traffic}"
 
 
+def _compute_text(result: dict) -> str:
+    """What the closed loop and the PointNets cost when computed, now or by the run whose
+    cache this one reused (the wall time of a cached run says nothing of that)."""
+    c = result.get("compute_s")
+    if not c:
+        return ""
+    return (f" (closed-loop evaluations {c['evaluation'] / 60:.1f} min and PointNet training "
+            f"{c['pointnet_training'] / 60:.1f} min of compute when made, cached or not)")
+
+
 def _episodes_text(result: dict) -> str:
     """'8 in town01, 7 in town02': how many evaluation starts "every start" means."""
     from cloudaug.sim import build_town
@@ -181,13 +191,14 @@ def write_report(result: dict, ex, results_dir: Path, models: dict, depth_model)
             prow.append(f"| {LABELS.get(name, name)} | {town} | " + " | ".join(f"{v:.3f}" for v in curve.values()) + " |")
     s = result["profile_settings"]
     episodes = f"{s['episodes']} episodes" if s["episodes"] else f"one episode per start: {_episodes_text(result)}"
+    wall = f"{result['wall_time_s'] / 60:.1f} min{_compute_text(result)}"
     traffic_text = (f", {s['eval_traffic']} moving vehicles in every episode (touching one is a collision)"
                     if s.get("eval_traffic") else "")
     text = f"""# The paper's experiment in the built-in simulator
 
 Made by `{result['command']}` (profile `{result['profile']}`: {s.get('note', '')};
 overrides of the profile, from the config file and --set: {json.dumps(result.get('profile_overrides') or {})}),
-cloudaug {result['cloudaug_version']}, seed {result['seed']}, wall time {result['wall_time_s'] / 60:.1f} min
+cloudaug {result['cloudaug_version']}, seed {result['seed']}, wall time {wall}
 on {result['machine']}. The numbers in `experiment.json` are the same.
 Training data: {_drives_text(s)}.
 

@@ -231,4 +231,9 @@ def test_traffic_reaches_the_recording_and_every_episode_and_keys_only_when_set(
     busy.evaluate(model, "selfsup", "town01")
     assert calls[2:] == [("eval", 0), ("eval", 8)]
     assert len(list((tmp_path / "evals").iterdir())) == 2
+    # a cached evaluation counts the compute it took when made, once per cache file
+    again = Experiment(PROFILES["fast"], {}, tmp_path, progress=False)
+    again.evaluate(model, "selfsup", "town01")
+    again.evaluate(model, "selfsup", "town01")
+    assert list(again.eval_s.values()) == list(quiet.eval_s.values()) and len(again.eval_s) == 1
     assert (tmp_path / "evals" / f"m-selfsup-town01-0.0-{_key(None, 135, 0)}.json").is_file()
