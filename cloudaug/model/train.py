@@ -49,8 +49,8 @@ class TrainConfig:
     depth_noise: float = 0.0    # each point moved along its ray by a factor 1 + N(0, sigma) (per-pixel depth error)
     feature_transform_weight: float = 0.001
     # exponential moving average of the weights (and BatchNorm statistics) per optimiser
-    # step; validation, the best epoch and the checkpoint use the average (0 = off). It
-    # smooths the epoch-to-epoch jumps of one short drive's val loss
+    # step; validation, the best epoch and the checkpoint use the average (0 = off). 0.998
+    # lowered ours on town01 by 0.03 (docs/results/levers.md), so it stays off
     ema_decay: float = 0.0
     workers: int = 0            # DataLoader workers (0 = in-process; the CPU is usually shared)
     seed: int = 0
