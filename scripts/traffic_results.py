@@ -10,6 +10,8 @@ default docs/results/traffic.json), so the steps can run one at a time:
     nice -n 10 .venv/bin/python scripts/traffic_results.py depth /tmp/trd/clutter01_t10 --time-budget 1500 [--automask off]
     nice -n 10 .venv/bin/python scripts/traffic_results.py render /tmp/trd/clutter01_t10
     nice -n 10 .venv/bin/python scripts/traffic_results.py eval clutter01 town02
+    .venv/bin/cloudaug experiment --config datasets/traffic.yaml --profile fast --only ours \
+        --results docs/results/traffic_experiment
     .venv/bin/python scripts/traffic_results.py summary /tmp/trd/clutter01_t10
 
 ghosts: cloudaug.sim.ghosts over every 5th base frame from frame 10, GT poses and depth,
@@ -181,7 +183,14 @@ def cmd_summary(args) -> None:
     js["depth_absrel_vehicles"] = depth.get("absrel_vehicles_20m")
     js["ghost_points_pct"] = ghosts.get("missing_static", {}).get("ghost_pct")
     js["ghost_points_pct_handling_off"] = ghosts.get("missing", {}).get("ghost_pct")
-    js["ratio_on_lane"] = None          # ours in the closed loop with traffic: not measured
+    # ours in the closed loop with traffic: `cloudaug experiment --config datasets/traffic.yaml
+    # --only ours --results docs/results/traffic_experiment` (trained on a clutter01 drive with
+    # 10 vehicles), its clutter01 cell: the town01 with parked cars and moving vehicles
+    exp = Path(args.experiment)
+    cell = (json.loads(exp.read_text())["configs"]["ours"].get("town01:clutter=2", {}).get("selfsup")
+            if exp.is_file() else None)
+    js["ratio_on_lane"] = cell["mean"] if cell else None
+    js["ratio_on_lane_ci95"] = cell["ci95"] if cell else None
     path.write_text(json.dumps(js, indent=2) + "\n")
     print({k: js[k] for k in ("ate_pct_of_path", "depth_absrel_vehicles", "ghost_points_pct",
                               "ghost_points_pct_handling_off", "ratio_on_lane")})
@@ -192,6 +201,8 @@ def main() -> None:
     ap.add_argument("step", choices=["ghosts", "poses", "depth", "render", "eval", "summary"])
     ap.add_argument("drives", nargs="+")
     ap.add_argument("--json", default=str(ROOT / "docs" / "results" / "traffic.json"))
+    ap.add_argument("--experiment", default=str(ROOT / "docs" / "results" / "traffic_experiment" / "experiment.json"),
+                    help="summary: the traffic experiment's results (ratio_on_lane)")
     ap.add_argument("--work", default="/tmp/trd/work")
     ap.add_argument("--profile", default="default")
     ap.add_argument("--steps", type=int, default=None)
