@@ -130,7 +130,7 @@ class Experiment:
     cache: Path
     log: list = field(default_factory=list)
     progress: bool = True
-    # seconds each evaluation and PointNet training this run used took when it was computed,
+    # seconds each evaluation and model training this run used took when it was computed,
     # now or by an earlier run whose cache this one reuses (by cache file: each counted once)
     eval_s: dict = field(default_factory=dict)
     train_s: dict = field(default_factory=dict)
@@ -198,6 +198,9 @@ class Experiment:
                 os.replace(tmp, out)
             finally:
                 tmp.unlink(missing_ok=True)
+        from cloudaug.model.checkpoint import load_checkpoint
+        history = load_checkpoint(out).get("metrics", {}).get("history", [])
+        self.train_s[out.name] = sum(float(h.get("seconds", 0.0)) for h in history)
         return out
 
     def train(self, dataset: Path, name: str, seed: int) -> Path:
@@ -209,14 +212,10 @@ class Experiment:
         # default never reuses a model trained under the old one
         mcfg, tcfg = resolve_profile(p.model_profile, seed, p.epochs, train_overrides=extra)
         key = _key(dataset.name, dataclasses.asdict(mcfg), _settings_key(tcfg))
-        path = self._model(name, key, f"PointNet {name} (seed {seed})",
+        return self._model(name, key, f"PointNet {name} (seed {seed})",
                            lambda out: train_pointnet(dataset, out, profile=p.model_profile, epochs=p.epochs,
                                                       seed=seed, train_overrides=extra or None,
                                                       progress=self.progress, log=None))
-        from cloudaug.model.checkpoint import load_checkpoint
-        history = load_checkpoint(path).get("metrics", {}).get("history", [])
-        self.train_s[path.name] = sum(float(h.get("seconds", 0.0)) for h in history)
-        return path
 
     def train_rgb(self, drives: list[Path], name: str, seed: int) -> Path:
         from cloudaug.model import train_rgb_baseline
@@ -383,7 +382,7 @@ def run_experiment(config_file: str | Path | None = None, profile: str = "fast",
         "mean_over_towns": mean_over_towns, "train_seeds": list(seeds),
         "wall_time_s": round(time.perf_counter() - t0, 1),
         "compute_s": {"evaluation": round(sum(ex.eval_s.values()), 1),
-                      "pointnet_training": round(sum(ex.train_s.values()), 1)},
+                      "training": round(sum(ex.train_s.values()), 1)},
         "cloudaug_version": __version__, "machine": platform.platform(), "seed": prof.seed,
         "command": " ".join([f"cloudaug experiment --config {config_file} --profile {profile}"]
                             + [f"--set {k}={json.dumps(v, separators=(',', ':'))}"

@@ -81,13 +81,13 @@ def _drives_text(settings: dict) -> str:
 
 
 def _compute_text(result: dict) -> str:
-    """What the closed loop and the PointNets cost when computed, now or by the run whose
+    """What the closed loop and the models cost when computed, now or by the run whose
     cache this one reused (the wall time of a cached run says nothing of that)."""
     c = result.get("compute_s")
     if not c:
         return ""
-    return (f" (closed-loop evaluations {c['evaluation'] / 60:.1f} min and PointNet training "
-            f"{c['pointnet_training'] / 60:.1f} min of compute when made, cached or not)")
+    return (f" (closed-loop evaluations {c['evaluation'] / 60:.1f} min and model training "
+            f"{c.get('training', c.get('pointnet_training', 0.0)) / 60:.1f} min of compute when made, cached or not)")
 
 
 def _episodes_text(result: dict) -> str:

@@ -197,10 +197,16 @@ def test_a_killed_training_leaves_no_cached_model(tmp_path):
     with pytest.raises(KeyboardInterrupt):
         ex._model("ours", "k", "ours", killed)
     assert not list((tmp_path / "models").iterdir())
+    from cloudaug.model.checkpoint import POINTNET_KIND, load_checkpoint, save_checkpoint
     calls = []
-    path = ex._model("ours", "k", "ours", lambda out: (calls.append(out), out.write_bytes(b"done")))
-    assert calls and path.read_bytes() == b"done" and path.name == "ours-k.pt"
+
+    def finished(out):
+        calls.append(out)
+        save_checkpoint(out, {"kind": POINTNET_KIND, "metrics": {"history": [{"seconds": 2.0}, {"seconds": 3.0}]}})
+    path = ex._model("ours", "k", "ours", finished)
+    assert calls and path.name == "ours-k.pt" and load_checkpoint(path)["metrics"]["history"][1]["seconds"] == 3.0
     assert ex._model("ours", "k", "ours", lambda out: calls.append(out)) == path and len(calls) == 1
+    assert ex.train_s == {"ours-k.pt": 5.0}            # its training time, counted once
 
 
 def test_traffic_reaches_the_recording_and_every_episode_and_keys_only_when_set(tmp_path, monkeypatch):
