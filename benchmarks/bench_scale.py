@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import shutil
 import statistics
 import tempfile
@@ -64,7 +65,6 @@ def ray_startup_s(workers: int) -> float:
 
 
 def long_drive(args) -> dict:
-    import os
     from cloudaug.sim import record_drive
     tmp = Path(tempfile.mkdtemp(prefix="bench_scale_long_"))
     try:
@@ -109,7 +109,6 @@ def main() -> None:
         return
     tmp = Path(tempfile.mkdtemp(prefix="bench_scale_"))
     try:
-        import os
         record(tmp / "fleet", args.drives, args.frames, args.analytic)
         poses = ({"poses.source": "gt/poses.txt"} if args.gt_poses or args.analytic
                  else {"poses.num_threads": args.sfm_threads})
