@@ -155,7 +155,8 @@ class Experiment:
             out = self.cache / "drives" / f"{name}{'-' + route if route else ''}-{key}"
             if not (out / "gt" / "steer.txt").is_file():
                 self.say(f"recording {name} in {p.record_town}{' on ' + route if route else ''} "
-                         f"({p.record_frames} frames, noise {noise}, {p.record_traffic} vehicles)")
+                         f"({p.record_frames} frames, noise {noise}"
+                         + (f", {p.record_traffic} vehicles)" if p.record_traffic else ")"))
                 record_drive(out, town=p.record_town, frames=p.record_frames, seed=p.seed, noise=noise,
                              route=route, overwrite=True, progress=self.progress, traffic=p.record_traffic)
             drives.append(out)
