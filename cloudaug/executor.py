@@ -1,9 +1,11 @@
 """Where the work of `generate` runs: in this process (`local`) or on Ray (`ray`).
 
-Both offer one operation, `map(fn, items, shared)`: call fn(item, shared) for every
-item and return the results in item order. The pipeline never sees which one it got,
-and since every task's randomness comes from its own (seed, frame, offset), the two give
-identical datasets.
+Both offer `map(fn, items, shared)`: call fn(item, shared) for every item and return the
+results in item order; and `map_then(...)`, a map whose every result fans out into tasks of
+a second function as soon as it is ready (a drive's synthesis starts while other drives
+are still in SfM, so no worker idles at the barrier between the stages). The pipeline
+never sees which one it got, and since every task's randomness comes from its own (seed,
+frame, offset), the two give identical datasets.
 """
 from __future__ import annotations
 
@@ -22,6 +24,14 @@ class Executor(Protocol):
     name: str
 
     def map(self, fn: Callable, items: Sequence, shared: Any = None, desc: str = "") -> list: ...
+
+    def map_then(self, fn: Callable, items: Sequence, shared: Any, then: Callable,
+                 expand: Callable[[int, Any], list], desc: str = "", then_desc: str = "") -> tuple[list, list]:
+        """fn(item, shared) for every item; once result r of item i is in, then(x, (r, shared))
+        for every x of expand(i, r). Returns fn's results in item order and, per item, then's
+        results in expand's order."""
+        ...
+
     def close(self) -> None: ...
 
 
@@ -38,6 +48,11 @@ class LocalExecutor:
         if len(items) <= 1:
             return [fn(it, shared) for it in items]
         return [fn(it, shared) for it in tqdm(items, desc=desc, disable=not self.progress)]
+
+    def map_then(self, fn, items, shared, then, expand, desc="", then_desc=""):
+        first = self.map(fn, items, shared, desc)
+        second = [self.map(then, expand(i, r), (r, shared), then_desc) for i, r in enumerate(first)]
+        return first, second
 
     def close(self) -> None:
         _forget(self)
@@ -82,6 +97,37 @@ class RayExecutor:
                     out[index[f]] = ray.get(f)
                     bar.update(1)
         return out
+
+    def map_then(self, fn, items, shared, then, expand, desc="", then_desc=""):
+        ray = self.ray
+        remote, remote_then = ray.remote(num_cpus=1)(fn), ray.remote(num_cpus=1)(then)
+        ref = ray.put(shared)
+        first: list = [None] * len(items)
+        second: list = [None] * len(items)
+        where: dict = {remote.remote(it, ref): (i, None) for i, it in enumerate(items)}   # future -> (item, sub)
+        pending = list(where)
+        with tqdm(total=len(items), desc=desc, disable=not self.progress) as bar, \
+                tqdm(total=0, desc=then_desc, disable=not self.progress) as bar_then:
+            while pending:
+                done, pending = ray.wait(pending, num_returns=1)
+                for f in done:
+                    i, j = where.pop(f)
+                    if j is not None:
+                        second[i][j] = ray.get(f)
+                        bar_then.update(1)
+                        continue
+                    first[i] = ray.get(f)
+                    bar.update(1)
+                    subs = expand(i, first[i])
+                    second[i] = [None] * len(subs)
+                    bar_then.total += len(subs)
+                    bar_then.refresh()
+                    if subs:           # queued behind the first stage's tasks still waiting (Ray runs FIFO)
+                        r_ref = ray.put((first[i], shared))
+                        new = {remote_then.remote(x, r_ref): (i, k) for k, x in enumerate(subs)}
+                        where.update(new)
+                        pending.extend(new)
+        return first, second
 
     def close(self) -> None:
         _forget(self)

@@ -325,10 +325,10 @@ PART_FIELDS = ("points", "n_valid", "dx", "frame")
 
 
 def synthesize_batch(item: tuple[int, int, int, str], shared: tuple) -> str:
-    """Synthesize base frames bases[lo:hi] of one drive into its own part file (a task)."""
-    q, lo, hi, part_path = item
-    drives, cfg = shared
-    d = drives[q]
+    """Synthesize base frames bases[lo:hi] of one drive into its own part file (a task);
+    `shared` is (the PreparedDrive, cfg)."""
+    _, lo, hi, part_path = item
+    d, cfg = shared
     part = Path(part_path)
     if part.exists():                                      # resumed: made by an earlier run
         return part_path
@@ -486,7 +486,21 @@ def _generate(paths, out: Path, cfg: Config, work: Path, overwrite, progress, ex
     prepared: list = []
     try:
         try:
-            prepared = ex.map(prepare_drive, items, cfg, desc="drives")
+            parts_dir = work / "parts"
+            parts_dir.mkdir(exist_ok=True)
+            _remove_stray_temporaries(parts_dir)
+            key = cfg.hash()[:12]
+
+            def drive_batches(q: int, d) -> list[tuple]:      # a drive's synthesis tasks, once it is prepared
+                if isinstance(d, Failure):
+                    return []
+                n = len(d.bases)
+                spans = [(lo, min(lo + batch_frames, n)) for lo in range(0, n, batch_frames)]
+                return [(q, lo, hi, str(parts_dir / f"{d.content_key[:16]}-{key}-{lo:06d}-{hi:06d}.npz"))
+                        for lo, hi in spans]
+
+            prepared, parts = ex.map_then(prepare_drive, items, cfg, synthesize_batch, drive_batches,
+                                          desc="drives", then_desc="trajectories")
             failed = [r for r in prepared if isinstance(r, Failure)]
             drives = [r for r in prepared if not isinstance(r, Failure)]
             if failed and not skip_failed:
@@ -496,16 +510,10 @@ def _generate(paths, out: Path, cfg: Config, work: Path, overwrite, progress, ex
                                     f"drive {f.name!r} failed: {f.message}{more}; pass --skip-failed to build from the rest")
             if not drives:
                 raise CloudaugError("every drive failed: " + "; ".join(f"{f.name}: {f.message}" for f in failed))
-            parts_dir = work / "parts"
-            parts_dir.mkdir(exist_ok=True)
-            _remove_stray_temporaries(parts_dir)
-            key = cfg.hash()[:12]
-            batches = []
-            for q, d in enumerate(drives):
-                for lo in range(0, len(d.bases), batch_frames):
-                    hi = min(lo + batch_frames, len(d.bases))
-                    batches.append((q, lo, hi, str(parts_dir / f"{d.content_key[:16]}-{key}-{lo:06d}-{hi:06d}.npz")))
-            part_files = ex.map(synthesize_batch, batches, (drives, cfg), desc="trajectories")
+            # batches numbered by the drives that were prepared (stream_parts' drive index)
+            ok = [q for q, d in enumerate(prepared) if not isinstance(d, Failure)]
+            batches = [(n, *b[1:]) for n, q in enumerate(ok) for b in drive_batches(q, prepared[q])]
+            part_files = [f for q in ok for f in parts[q]]
         finally:
             ex.close()
         with DatasetWriter(out, cfg.output.format, num_points=cfg.clouds.num_points, overwrite=overwrite,
@@ -531,7 +539,7 @@ def _load_part(batch: tuple, path: str, drives: list[PreparedDrive], cfg: Config
     part = read_part(path, rows, cfg.clouds.num_points)
     if part is None:
         Path(path).unlink(missing_ok=True)
-        synthesize_batch(batch, (drives, cfg))
+        synthesize_batch(batch, (drives[q], cfg))
         part = read_part(path, rows, cfg.clouds.num_points)
         if part is None:
             raise CloudaugError(f"{path}: cannot write a readable part file in the work folder")
