@@ -83,12 +83,8 @@ def main() -> None:
     dash["details"]["ratio_on_lane"] = {"towns": {t: x["mean"] for t, x in out["towns"].items()},
                                         "seeds": out["seeds"], "from": "dashcam_closed_loop.json"}
     (res / "dashcam.json").write_text(json.dumps(dash, indent=2, default=float) + "\n")
-    md = (res / "dashcam.md").read_text()
-    md = md.replace("| ratio_on_lane | not measured |", f"| ratio_on_lane | {dash['ratio_on_lane']:.3f} |")
-    md = md.replace("The ablation (each step off) and\nratio_on_lane were not run.",
-                    "The ablation (each step off) was not run. ratio_on_lane: mean over "
-                    f"{', '.join(out['towns'])} and seeds {a.seeds}, from `dashcam_closed_loop.md`.")
-    (res / "dashcam.md").write_text(md)
+    from dashcam_results import write_md      # this script's folder is on sys.path
+    write_md(dash)
     rows = "\n".join(f"| {t} | {x['mean']:.3f} [{x['ci95'][0]:.2f}, {x['ci95'][1]:.2f}] | "
                      + " ".join(f"{v:.2f}" for v in x["starts"]) + " | " + " ".join(f"{v:.3f}" for v in x["seeds"])
                      + " |" for t, x in out["towns"].items())

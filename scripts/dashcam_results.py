@@ -1,7 +1,7 @@
 """Issue 16 figures on the simulator's dash-cam recording: docs/results/dashcam.md + .json.
 
     python scripts/dashcam_results.py --work /tmp/dashcam [--frames 600] [--size 640x360]
-        [--depth-steps 1000] [--no-record]
+        [--depth-steps 1000] [--no-record] [--ablation]
 
 1. records town01 with the dash-cam (`cloudaug sim record --camera dashcam`, a
    `--dashcam-config` for the frame size): distorted wide lens (k1 = -0.3), hood, exposure
@@ -13,13 +13,17 @@
    undistorted with the estimated lens);
 4. writes the figures; what was not measured is null. ratio_on_lane (a PointNet trained on
    the dataset, driven in the closed loop with the dash-cam camera) is measured by
-   scripts/dashcam_closed_loop.py; a run of this script keeps its value.
+   scripts/dashcam_closed_loop.py; a run of this script keeps its value;
+5. with `--ablation`, generates again with each handling step off in turn (the rest on),
+   each from a copy of the full run's work folder, so only the stages the step changes run
+   again, and adds a row per step to the table (`ablation` in dashcam.json).
 """
 from __future__ import annotations
 
 import argparse
 import json
 import os
+import shutil
 import subprocess
 import sys
 import time
@@ -27,6 +31,8 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+
+from cloudaug.io.calibration import Lens, read_calibration, undistorter
 
 ROOT = Path(__file__).resolve().parents[1]
 KEYS = ("focal_err_pct", "line_rms_px", "registered_ratio", "ate_pct_of_path", "depth_absrel", "hood_points",
@@ -40,12 +46,32 @@ def run(cmd: list[str]) -> float:
     return time.perf_counter() - t
 
 
-def hood_points(ds: Path, rec: Path, selfcal: dict) -> int:
+def dataset_lens(ds: Path, selfcal: dict) -> Lens:
+    """The lens the dataset's frames were seen through: the self-calibrated one, else the
+    stored pinhole (the --fov guess; frames then stay as recorded, distorted)."""
+    d = selfcal.get("lens")
+    if d:
+        dist = d.get("distortion", {}).get("coeffs", [])
+        return Lens(d["width"], d["height"], d["fx"], d["fy"], d["cx"], d["cy"], "opencv" if dist else "pinhole", dist)
     from cloudaug.data import open_dataset
-    from cloudaug.io.calibration import Lens, undistorter
-    d = selfcal["lens"]
-    dist = d.get("distortion", {}).get("coeffs", [])
-    lens = Lens(d["width"], d["height"], d["fx"], d["fy"], d["cx"], d["cy"], "opencv" if dist else "pinhole", dist)
+    with open_dataset(ds) as r:
+        K = np.asarray(r["sequences/K"])[0]
+        h, w = (int(x) for x in np.asarray(r["sequences/image_size"])[0])
+    return Lens(w, h, K[0, 0], K[1, 1], K[0, 2], K[1, 2])
+
+
+def lens_figures(rec: Path, lens: Lens, selfcal: dict) -> dict:
+    """focal_err_pct and line_rms_px: the self-calibration's own, else the lens's against gt."""
+    if selfcal.get("focal_err_pct") is not None:
+        return {"focal_err_pct": selfcal["focal_err_pct"], "line_rms_px": selfcal.get("line_rms_px")}
+    from cloudaug.poses.selfcal import focal_error_pct, line_rms_px
+    true = read_calibration(rec / "gt" / "calibration.json")
+    return {"focal_err_pct": focal_error_pct(true, lens),
+            "line_rms_px": line_rms_px(true.scaled(lens.width, lens.height), lens)}
+
+
+def hood_points(ds: Path, rec: Path, lens: Lens) -> int:
+    from cloudaug.data import open_dataset
     cam, und = undistorter(lens)
     gt = cv2.imread(str(rec / "gt" / "hood_mask.png"), cv2.IMREAD_GRAYSCALE) > 0
     gt = cv2.resize(gt.astype(np.uint8), (lens.width, lens.height), interpolation=cv2.INTER_NEAREST) > 0
@@ -66,6 +92,30 @@ def hood_points(ds: Path, rec: Path, selfcal: dict) -> int:
     return hits
 
 
+def figures(ds: Path, rec: Path) -> tuple[dict, dict]:
+    """The issue's figures of one generated dataset (ratio_on_lane aside), and its quality report."""
+    from cloudaug.data import open_dataset
+    with open_dataset(ds) as r:
+        q = r.meta.quality
+    sc = q.get("frames", {}).get("self_calibration", {})
+    lens = dataset_lens(ds, sc)
+    res = {**lens_figures(rec, lens, sc),
+           "registered_ratio": q["poses"].get("registered_ratio"),
+           "ate_pct_of_path": q["poses"].get("ate_pct_of_path"),
+           "depth_absrel": q["depth"].get("absrel"),
+           "hood_points": hood_points(ds, rec, lens)}
+    return res, q
+
+
+# each handling step switched off in turn, the others on (--ablation)
+ABLATION = {
+    "no self-calibration (pinhole from --fov 100)": ["poses.self_calibrate=false"],
+    "no hood mask": ["frames.mask=null"],
+    "keyframes by frame count (no parallax rule, no stop handling)": ["poses.keyframe_min_parallax_px=0"],
+    "no exposure compensation": ["depth.exposure_compensation=false"],
+}
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--work", type=Path, required=True)
@@ -74,6 +124,7 @@ def main() -> None:
     ap.add_argument("--depth-steps", type=int, default=1000)
     ap.add_argument("--no-record", action="store_true", help="reuse WORK/rec")
     ap.add_argument("--no-generate", action="store_true", help="report on WORK/dashcam.zarr as it is")
+    ap.add_argument("--ablation", action="store_true", help="also generate with each handling step off")
     a = ap.parse_args()
     w, h = (int(x) for x in a.size.split("x"))
     work = a.work
@@ -95,53 +146,85 @@ def main() -> None:
     env = " ".join(f"{k}={os.environ[k]}" for k in ("OMP_NUM_THREADS", "MKL_NUM_THREADS") if k in os.environ)
     cmds["generate"] = (env + " " if env else "") + " ".join(["cloudaug"] + cmd[3:])
     seconds = None if a.no_generate else run(cmd)
-    old = ROOT / "docs" / "results" / "dashcam.json"
-    if seconds is None and old.is_file():          # reporting again: the generate time of the run that made it
-        seconds = json.loads(old.read_text()).get("details", {}).get("generate_s")
-    from cloudaug.data import open_dataset
-    with open_dataset(ds) as r:
-        q = r.meta.quality
+    out = ROOT / "docs" / "results"
+    old = json.loads((out / "dashcam.json").read_text()) if (out / "dashcam.json").is_file() else {}
+    if seconds is None:                  # reporting again: the generate time of the run that made it
+        seconds = old.get("details", {}).get("generate_s")
+    res, q = figures(ds, rec)
+    res["ratio_on_lane"] = old.get("ratio_on_lane")  # scripts/dashcam_closed_loop.py measures it; kept here
     sc = q.get("frames", {}).get("self_calibration", {})
-    res = {
-        "focal_err_pct": sc.get("focal_err_pct"),
-        "line_rms_px": sc.get("line_rms_px"),
-        "registered_ratio": q["poses"].get("registered_ratio"),
-        "ate_pct_of_path": q["poses"].get("ate_pct_of_path"),
-        "depth_absrel": q["depth"].get("absrel"),
-        "hood_points": hood_points(ds, rec, sc) if sc.get("lens") else None,
-        # measured by scripts/dashcam_closed_loop.py, kept when this report is made again
-        "ratio_on_lane": json.loads(old.read_text()).get("ratio_on_lane") if old.is_file() else None,
-    }
-    extra = {"frames": a.frames, "size": [w, h], "generate_s": round(seconds, 1) if seconds else None, "commands": cmds,
+    extra = {"frames": a.frames, "size": [w, h], "depth_steps": a.depth_steps, "work": str(work),
+             "generate_s": round(seconds, 1) if seconds else None, "commands": cmds,
              "self_calibration": {k: sc.get(k) for k in ("focal_px", "focal_guess_px", "k1", "k2", "k1_err", "k2_err",
                                                          "registered_ratio", "mean_reproj_error_px")},
              "static_mask": q.get("frames", {}).get("static_mask"),
              "poses": {k: q["poses"].get(k) for k in ("stopped_frames", "moving_frames", "num_keyframes", "mapper",
                                                       "rot_err_deg", "scale_error_pct", "remedy", "warnings")},
              "synthesis": q.get("synthesis", {}).get("frames_dropped")}
-    out = ROOT / "docs" / "results"
-    (out / "dashcam.json").write_text(json.dumps({**res, "details": extra}, indent=2, default=float) + "\n")
-    rows = "\n".join(f"| {k} | {res[k] if res[k] is not None else 'not measured'} |" for k in KEYS)
-    (out / "dashcam.md").write_text(f"""# Dash-cam recording (issue 16)
+    if "ratio_on_lane" in old.get("details", {}):
+        extra["ratio_on_lane"] = old["details"]["ratio_on_lane"]
+    ablation = old.get("ablation", {})
+    if a.ablation:
+        ablation = {}
+        for i, (name, off) in enumerate(ABLATION.items()):
+            keys = {x.split("=")[0] for x in off}
+            var_sets = [x for x in sets if x.split("=")[0] not in keys] + off
+            var_ds, var_work = work / f"ablation{i}.zarr", work / f"ablation{i}.work"
+            if not var_work.exists():   # the full run's caches: only what this step changes runs again
+                shutil.copytree(work / "dashcam.zarr.work", var_work,
+                                ignore=shutil.ignore_patterns("parts", "clouds-*", "*.lock"))
+            var_cmd = cli + ["generate", str(rec / "drive.mp4"), "--out", str(var_ds), "--work", str(var_work),
+                             "--fov", "100", "--size", f"{w}x{h}", "--overwrite"] + \
+                [x for s in var_sets for x in ("--set", s)]
+            t = run(var_cmd) if not var_ds.exists() else None
+            f, vq = figures(var_ds, rec)
+            ablation[name] = {**f, "sets": off, "generate_s": round(t, 1) if t else None,
+                              "mapper": vq["poses"].get("mapper"), "warnings": vq["poses"].get("warnings")}
+            print(name, json.dumps(f), flush=True)
+    report = {**res, "details": extra}
+    if ablation:
+        report["ablation"] = ablation
+    (out / "dashcam.json").write_text(json.dumps(report, indent=2, default=float) + "\n")
+    write_md(report)
+    print(json.dumps(res, indent=2))
 
-Made by `OMP_NUM_THREADS=1 MKL_NUM_THREADS=1 nice -n 10 python scripts/dashcam_results.py --work {work}
---frames {a.frames} --size {a.size} --depth-steps {a.depth_steps}` (the recording was made by a first run,
-later runs passed `--no-record` and reused it), which ran:
+
+def _cell(v) -> str:
+    if v is None:
+        return "—"
+    return str(v) if isinstance(v, int) else f"{v:.3g}"
+
+
+def write_md(report: dict) -> None:
+    """docs/results/dashcam.md from dashcam.json (also called by dashcam_closed_loop.py)."""
+    d = report["details"]
+    rows = [("full handling", report)] + list(report.get("ablation", {}).items())
+    table = "\n".join(f"| {name} | " + " | ".join(_cell(r.get(k)) for k in KEYS) + " |" for name, r in rows)
+    cmds = d["commands"]
+    abl = " --ablation" if report.get("ablation") else ""
+    rol = d.get("ratio_on_lane")
+    rol_note = (f"ratio_on_lane is the mean over {', '.join(rol['towns'])} and seeds "
+                f"{', '.join(map(str, rol['seeds']))}, from `dashcam_closed_loop.md`; it was measured for "
+                "the full handling only." if rol else "ratio_on_lane was not measured.")
+    (ROOT / "docs" / "results" / "dashcam.md").write_text(f"""# Dash-cam recording (issue 16)
+
+Made by `OMP_NUM_THREADS=1 MKL_NUM_THREADS=1 nice -n 10 python scripts/dashcam_results.py --work {d['work']}
+--frames {d['frames']} --size {d['size'][0]}x{d['size'][1]} --depth-steps {d['depth_steps']}{abl}`, which ran:
 
     {cmds['record']}
     {cmds['generate']}
 
-Full handling (self-calibration, hood mask, keyframes by parallax with stops, exposure
-compensation); no intrinsics.json, `--fov 100` as the guess.
+Full handling: self-calibration, hood mask, keyframes by parallax with stops, exposure
+compensation; no intrinsics.json, `--fov 100` as the guess. Each ablation row switches one
+step off (the `--set` it names replaces the full run's) and generates again from a copy of
+the full run's work folder, so only the stages that step changes run again.
 
-| figure | value |
-|---|---|
-{rows}
+| run | {' | '.join(KEYS)} |
+|---|{'---|' * len(KEYS)}
+{table}
 
-Details (self-calibration, hood, stops): `dashcam.json`. The ablation (each step off) and
-ratio_on_lane were not run.
+{rol_note} Details (self-calibration, hood, stops, each run's settings): `dashcam.json`.
 """)
-    print(json.dumps(res, indent=2))
 
 
 if __name__ == "__main__":
