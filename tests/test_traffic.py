@@ -2,7 +2,6 @@
 traffic=0 output unchanged, gap keeping, collisions with traffic in the closed loop."""
 from __future__ import annotations
 
-import hashlib
 import json
 
 import cv2
@@ -70,14 +69,23 @@ def test_vehicle_depth_and_mask_match_the_analytic_box(town01):
     assert np.array_equal(rgb0[~m], rgb[~m])
 
 
-def test_traffic_zero_reproduces_the_old_frames(tmp_path):
-    """The hash of a recording made before traffic existed (clutter01, 4 frames)."""
+def test_traffic_zero_writes_what_the_static_renderer_renders(tmp_path):
+    """traffic=0 leaves a recording as it was before traffic existed: every frame and depth
+    map is the static renderer's at the recorded pose, an empty traffic cast changes no
+    pixel, and no traffic file or key is written. (This compared a sha256 of the files
+    until a fresh install of the same pinned ranges changed the rendered bits.)"""
     out = record_drive(tmp_path / "d", town="clutter01", frames=4, threads=1)
-    h = hashlib.sha256()
-    for f in sorted((out / "frames").iterdir()) + sorted((out / "gt" / "depth").iterdir()):
-        h.update(f.read_bytes())
-    h.update((out / "gt" / "poses.txt").read_bytes())
-    assert h.hexdigest() == "abcd0fb69920b9496b1ad14fabeb964a53ee0aaa0bdfd68ac7a4ea00c6a691eb"
+    ren = Renderer(build_town("clutter01"), threads=1)
+    poses = np.loadtxt(out / "gt" / "poses.txt").reshape(-1, 3, 4)
+    assert len(poses) == 4
+    for i, P in enumerate(poses):
+        T = np.vstack([P, [0, 0, 0, 1]])
+        rgb, depth = ren.render(T)
+        png = cv2.imread(str(out / "frames" / f"{i:06d}.png"))[:, :, ::-1]
+        assert np.array_equal(png, rgb)
+        np.testing.assert_array_equal(np.load(out / "gt" / "depth" / f"{i:06d}.npy"), depth)
+        rgb_t, depth_t, inst = ren.render_traffic(T, [])
+        assert np.array_equal(rgb_t, rgb) and np.array_equal(depth_t, depth) and not inst.any()
     assert not (out / "gt" / "instances").exists() and not (out / "gt" / "traffic.json").exists()
     assert "traffic" not in json.loads((out / "gt" / "sim.json").read_text())
 
