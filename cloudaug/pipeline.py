@@ -27,7 +27,7 @@ from cloudaug.augment import Drive, lateral_motions, synthesize_frame
 from cloudaug.clouds import frame_cloud
 from cloudaug.config import Config
 from cloudaug.fill_in import FILL_IN
-from cloudaug.io.frames import Sequence
+from cloudaug.io.frames import FocalUnknownError, Sequence
 from cloudaug.io.lazy import CloudStore, LazyStack
 from cloudaug.io.layouts import load_drive
 from cloudaug.labels import delta_x_for_offsets, lookahead_targets, steering_from_dx
@@ -243,12 +243,30 @@ def resolve_sources(cfg: Config, drive: Path) -> Config:
                                depth=dataclasses.replace(cfg.depth, source=depth))
 
 
+# the provisional horizontal FOV of frames nothing is known about; self-calibration's focal
+# sweep replaces it (cloudaug/poses/selfcal.py)
+PROVISIONAL_FOV_DEG = 90.0
+
+
+def _load_frames(path: Path, cfg: Config) -> Sequence:
+    """The drive's frames; with no calibration file and no --fov, self-calibration (when on)
+    starts from a focal sweep instead of a guess."""
+    try:
+        return load_drive(path, cfg.frames)
+    except FocalUnknownError:
+        if not (cfg.poses.self_calibrate and cfg.poses.source == "colmap"):
+            raise
+    seq = load_drive(path, dataclasses.replace(cfg.frames, fov_deg=PROVISIONAL_FOV_DEG))
+    seq.focal_unknown = True
+    return seq
+
+
 def prepare_drive(item: tuple[int, str, str, str, bool], cfg: Config) -> PreparedDrive | Failure:
     """Decode, poses, depth and edge clouds of one drive (a task of its own)."""
     index, name, path, work_dir, progress = item
     cfg = resolve_sources(cfg, Path(path))
     try:
-        seq = load_drive(Path(path), cfg.frames)
+        seq = _load_frames(Path(path), cfg)
         seq.name = name
         fingerprint = input_fingerprint(Path(path), cfg.frames.calibration)
         work = Path(work_dir)

@@ -11,9 +11,12 @@ import cv2
 import numpy as np
 import pytest
 
+from cloudaug import CloudaugError
 from cloudaug.config import PosesConfig
 from cloudaug.geometry import Camera
 from cloudaug.io.calibration import Lens, distort_maps
+from cloudaug.io.frames import FocalUnknownError
+from cloudaug.poses import selfcal
 from cloudaug.poses.selfcal import apply_lens, estimate_lens, focal_error_pct, line_rms_px
 
 # a dash-cam-like lens (k1 = -0.3) at 640x360
@@ -78,19 +81,92 @@ def test_apply_lens_undistorts_frames_mask_and_camera(tmp_path):
 sim = pytest.importorskip("cloudaug.sim")
 
 
+class _Model:
+    def __init__(self, registered, error):
+        self.registered, self.error = registered, error
+
+    def num_reg_images(self):
+        return self.registered
+
+    def compute_mean_reprojection_error(self):
+        return self.error
+
+
+def _fake_sweep(monkeypatch, outcomes):
+    """sweep_focal over fake mappings: outcomes[fov] = (registered, error, refined focal) or None."""
+    calls = []
+
+    def calibrate(images, keys, guess, static, cfg, work, seed, mappers):
+        fov = float(np.degrees(2 * np.arctan(guess.width / 2 / guess.fx)))
+        fov = min(selfcal.SWEEP_FOV_DEG, key=lambda f: abs(f - fov))
+        calls.append(fov)
+        o = outcomes[fov]
+        return ((_Model(o[0], o[1]), "incremental") if o else None), []
+
+    def lens_of(rec, work, guess):
+        f = next(o[2] for o in outcomes.values() if o and o[0] == rec.registered and o[1] == rec.error)
+        return Lens(guess.width, guess.height, f, f, guess.cx, guess.cy)
+
+    monkeypatch.setattr(selfcal, "_calibrate", calibrate)
+    monkeypatch.setattr(selfcal, "_lens_of", lens_of)
+    return calls
+
+
+def test_focal_sweep_stops_when_two_starts_agree_and_takes_the_best(monkeypatch, tmp_path):
+    calls = _fake_sweep(monkeypatch, {50.0: (40, 0.6, 500.0), 70.0: (40, 0.5, 234.0), 90.0: (40, 0.4, 236.0),
+                                      110.0: (40, 0.3, 900.0), 130.0: None})
+    guess = Camera.from_fov(640, 360, 90.0)
+    cam, tried = selfcal.sweep_focal(None, np.arange(100), guess, None, PosesConfig(), tmp_path, False, 0)
+    assert calls == [50.0, 70.0, 90.0]                   # 234 and 236 agree within 2 %: no more starts
+    assert cam.fx == pytest.approx(236.0) and cam.fy == pytest.approx(236.0)   # lowest error of the best registered
+    assert (cam.cx, cam.cy, cam.width, cam.height) == (guess.cx, guess.cy, 640, 360)
+    assert [r["fov_deg"] for r in tried] == calls
+
+
+def test_focal_sweep_prefers_registration_and_fails_clearly_without_a_model(monkeypatch, tmp_path):
+    _fake_sweep(monkeypatch, {50.0: (30, 0.2, 400.0), 70.0: (39, 0.9, 250.0), 90.0: None, 110.0: (12, 0.1, 100.0),
+                              130.0: (20, 0.3, 700.0)})
+    cam, _ = selfcal.sweep_focal(None, np.arange(100), Camera.from_fov(640, 360, 90.0), None, PosesConfig(),
+                                 tmp_path, False, 0)
+    assert cam.fx == pytest.approx(250.0)              # most keyframes registered beats a lower error
+    _fake_sweep(monkeypatch, {f: None for f in selfcal.SWEEP_FOV_DEG})
+    with pytest.raises(CloudaugError, match="--fov"):
+        selfcal.sweep_focal(None, np.arange(100), Camera.from_fov(640, 360, 90.0), None, PosesConfig(), tmp_path,
+                            False, 0)
+
+
+def test_frames_without_any_intrinsics_load_for_self_calibration_only(tmp_path):
+    from cloudaug.config import load_config
+    from cloudaug.pipeline import PROVISIONAL_FOV_DEG, _load_frames
+    for i in range(3):
+        cv2.imwrite(str(tmp_path / f"{i:06d}.png"), np.full((90, 160, 3), 40 * i, np.uint8))
+    with pytest.raises(FocalUnknownError, match="--fov"):
+        _load_frames(tmp_path, load_config(values={"frames.width": 160, "frames.height": 90}))
+    seq = _load_frames(tmp_path, load_config(values={"frames.width": 160, "frames.height": 90,
+                                                     "poses.self_calibrate": True}))
+    assert seq.focal_unknown and len(seq) == 3
+    np.testing.assert_allclose(seq.camera.K, Camera.from_fov(160, 90, PROVISIONAL_FOV_DEG).K)
+    seq = _load_frames(tmp_path, load_config(values={"frames.width": 160, "frames.height": 90, "frames.fov_deg": 60,
+                                                     "poses.self_calibrate": True}))
+    assert not seq.focal_unknown                        # a --fov guess is taken as it is
+
+
 @pytest.mark.slow
-def test_self_calibration_on_simulator_frames_through_a_distorting_lens(tmp_path):
+@pytest.mark.parametrize("fov_guess", [100.0, None])
+def test_self_calibration_on_simulator_frames_through_a_distorting_lens(tmp_path, fov_guess):
     """80 frames of town01 ray-cast in a wide pinhole and remapped through LENS (k1 = -0.3):
-    self-calibration from a 100-degree guess (f = 268.5 px; true 330)."""
+    self-calibration from a 100-degree guess (f = 268.5 px; true 330), or with nothing
+    known of the focal length (a focal sweep first)."""
     N = 80
     rcam = Camera(np.array([[330.0, 0, 399.5], [0, 330.0, 229.5], [0, 0, 1]]), 800, 460)
     d = sim.record_drive(tmp_path / "rec", town="town01", frames=N, seed=0, camera=rcam)
     mx, my = distort_maps(LENS, rcam)
     imgs = np.stack([cv2.remap(cv2.cvtColor(cv2.imread(str(d / "frames" / f"{i:06d}.png")), cv2.COLOR_BGR2RGB),
                                mx, my, cv2.INTER_LINEAR) for i in range(N)])
-    seq = SimpleNamespace(images=imgs, camera=Camera.from_fov(640, 360, 100.0), source=Path(tmp_path / "none"),
-                          static_mask=None)
+    seq = SimpleNamespace(images=imgs, camera=Camera.from_fov(640, 360, fov_guess or 90.0),
+                          source=Path(tmp_path / "none"), static_mask=None, focal_unknown=fov_guess is None)
     est, info = estimate_lens(seq, PosesConfig(num_threads=1), tmp_path / "work", progress=False)
     assert info["registered_ratio"] >= 0.9, info
     assert abs(focal_error_pct(LENS, est)) < 2.0, (est, info)
     assert line_rms_px(LENS, est) < 1.0, est
+    assert ("focal_sweep" in info) == (fov_guess is None)

@@ -31,6 +31,11 @@ CALIBRATION_FILES = ("intrinsics.json", "calibration.yaml", "calibration.yml", "
                      "camchain.yaml", "cameras.txt")
 
 
+class FocalUnknownError(CloudaugError):
+    """No calibration file and no --fov: nothing is known of the focal length (generate then
+    self-calibrates from a focal sweep when poses.self_calibrate is on)."""
+
+
 @dataclass
 class Sequence:
     """A decoded drive: RGB frames at the stored size, their camera and timestamps."""
@@ -46,6 +51,7 @@ class Sequence:
     lens: Lens | None = None                 # the input's lens at its native size (None: --fov)
     undistorted: bool = False                # frames were undistorted into `camera`
     static_mask: np.ndarray | None = None    # (H, W) bool: the car's own hood (frames.mask), set by generate
+    focal_unknown: bool = False              # camera is a provisional guess (no calibration, no --fov)
 
     def lens_report(self) -> dict | None:
         """What the quality report records about the input lens (model, coefficients, source
@@ -124,8 +130,9 @@ def _native_lens(root: Path, native_w: int, native_h: int, cfg: FramesConfig, wh
         return lens
     if cfg.fov_deg is not None:
         return Lens.pinhole(Camera.from_fov(native_w, native_h, cfg.fov_deg))
-    raise CloudaugError(f"{what}: no intrinsics.json (or other calibration file) beside the frames and no --fov "
-                        "given; pass --fov DEGREES (horizontal field of view) or add intrinsics.json")
+    raise FocalUnknownError(f"{what}: no intrinsics.json (or other calibration file) beside the frames and no --fov "
+                            "given; pass --fov DEGREES (horizontal field of view), add intrinsics.json, or "
+                            "--set poses.self_calibrate=true to estimate the lens from the video")
 
 
 def _camera_and_undistort(root: Path, native_w: int, native_h: int, cfg: FramesConfig, what: Path):

@@ -42,6 +42,11 @@ log = logging.getLogger(__name__)
 MODEL = "RADIAL"
 MAX_KEYFRAMES = 150
 VERSION = 1
+# with no focal guess at all (no --fov): starting guesses (horizontal FOV of the stored
+# frames), each tried on SWEEP_KEYFRAMES keyframes; the best model's refined focal is the guess
+SWEEP_FOV_DEG = (50.0, 70.0, 90.0, 110.0, 130.0)
+SWEEP_KEYFRAMES = 40
+SWEEP_AGREE = 0.02
 
 
 # ---------------------------------------------------------------------------- metrics
@@ -131,11 +136,11 @@ def _intrinsics_known(sequence) -> bool:
 def estimate_lens(sequence, cfg, work: Path, progress: bool = True, seed: int = 0) -> tuple[Lens, dict]:
     """The lens of the frames (at their stored size) by pycolmap self-calibration (cached in
     `work` under a fingerprint of the keyframes, the guess and the mask)."""
-    from cloudaug.poses import colmap
     from cloudaug.poses.keyframes import select_keyframes
     from cloudaug.poses.pipeline import _fingerprint, _say
 
     images = sequence.images
+    focal_unknown = bool(getattr(sequence, "focal_unknown", False))   # no --fov: sweep_focal finds a guess
     guess: Camera = sequence.camera
     static = getattr(sequence, "static_mask", None)
     keys, _ = select_keyframes(images, cfg.keyframe_min_flow_px, 3 * cfg.keyframe_max_gap,
@@ -147,7 +152,8 @@ def estimate_lens(sequence, cfg, work: Path, progress: bool = True, seed: int = 
                             f"{len(keys)} (does the camera move?); pass the intrinsics (intrinsics.json)")
     sample = np.stack([np.asarray(images[int(k)])[::8, ::8] for k in keys[:: max(1, len(keys) // 10)]])
     fp = _fingerprint("selfcal", VERSION, MODEL, [int(k) for k in keys], guess.K, guess.width, guess.height, sample,
-                      *([np.packbits(static)] if static is not None else []), cfg.match_overlap, cfg.max_features)
+                      *([np.packbits(static)] if static is not None else []), cfg.match_overlap, cfg.max_features,
+                      *(["focal sweep", SWEEP_FOV_DEG, SWEEP_KEYFRAMES] if focal_unknown else []))
     out = work / "lens.json"
     if out.is_file():
         try:
@@ -161,16 +167,45 @@ def estimate_lens(sequence, cfg, work: Path, progress: bool = True, seed: int = 
     if work.exists():
         shutil.rmtree(work)
     work.mkdir(parents=True)
+    sweep = None
+    if focal_unknown:
+        guess, sweep = sweep_focal(images, keys, guess, static, cfg, work / "sweep", progress, seed)
+    _say(progress, f"self-calibration: {MODEL} camera from f = {guess.fx:.1f} px over {len(keys)} keyframes")
+    best, tried = _calibrate(images, keys, guess, static, cfg, work, seed, ("incremental", "global"))
+    if best is None or best[0].num_reg_images() < max(8, 0.5 * len(keys)):
+        raise CloudaugError(f"{sequence.source}: self-calibration failed: "
+                            + "; ".join(f"{t['mapper']}: {t['registered']}/{len(keys)} keyframes" for t in tried)
+                            + ". Try: intrinsics.json with the camera's calibration, or another --fov guess")
+    rec, mapper = best
+    lens = _lens_of(rec, work, guess)
+    info = {"model": MODEL, "mapper": mapper, "attempts": tried, "num_keyframes": int(len(keys)),
+            "registered": int(rec.num_reg_images()), "registered_ratio": float(rec.num_reg_images() / len(keys)),
+            "mean_reproj_error_px": float(rec.compute_mean_reprojection_error()),
+            "focal_guess_px": float(guess.fx), "focal_px": float(lens.fx), "k1": float(lens.dist[0]) if lens.dist else 0.0,
+            "k2": float(lens.dist[1]) if len(lens.dist) > 1 else 0.0, "lens": lens.to_dict()}
+    if sweep is not None:
+        info["focal_sweep"] = sweep
+    tmp = out.with_suffix(".tmp")
+    tmp.write_text(json.dumps({"fingerprint": fp, "lens": {**lens.to_dict(), "model": lens.model,
+                                                            "dist": list(lens.dist)}, "info": info}, indent=1))
+    tmp.replace(out)
+    return lens, info
+
+
+def _calibrate(images, keys, guess: Camera, static, cfg, work: Path, seed: int, mappers) -> tuple:
+    """Features, sequential matches and a mapping with the intrinsics refined, from `guess`
+    (a RADIAL camera): ((largest reconstruction, mapper) or None, what each mapper registered).
+    Stops at the first mapper that registers 90 % of the keyframes."""
+    from cloudaug.poses import colmap
     num_threads = int(getattr(cfg, "num_threads", -1))
     names = colmap.write_images(images, keys, work / "images")
     db = work / "database.db"
     mask = colmap.write_camera_mask(static, work / "camera_mask.png") if static is not None else None
-    _say(progress, f"self-calibration: {MODEL} camera from f = {guess.fx:.1f} px over {len(keys)} keyframes")
     colmap.extract_features(db, work / "images", names, guess, True, cfg.max_features, num_threads, mask,
                             camera_model=MODEL)
     colmap.match_sequential(db, cfg.match_overlap, False, num_threads, seed)
     best, tried = None, []
-    for mapper in ("incremental", "global"):
+    for mapper in mappers:
         try:
             recs = colmap.run_mapper(mapper, db, work / "images", work / f"sparse_{mapper}", True, seed, num_threads)
         except Exception as e:  # noqa: BLE001 - pycolmap raises plain RuntimeError/ValueError
@@ -182,11 +217,11 @@ def estimate_lens(sequence, cfg, work: Path, progress: bool = True, seed: int = 
             best = (recs[0], mapper)
         if n >= 0.9 * len(keys):
             break
-    if best is None or best[0].num_reg_images() < max(8, 0.5 * len(keys)):
-        raise CloudaugError(f"{sequence.source}: self-calibration failed: "
-                            + "; ".join(f"{t['mapper']}: {t['registered']}/{len(keys)} keyframes" for t in tried)
-                            + ". Try: intrinsics.json with the camera's calibration, or another --fov guess")
-    rec, mapper = best
+    return best, tried
+
+
+def _lens_of(rec, work: Path, guess: Camera) -> Lens:
+    """The reconstruction's camera as a Lens at the guess's frame size."""
     txt = work / "model_txt"
     txt.mkdir(exist_ok=True)
     rec.write_text(str(txt))
@@ -194,16 +229,46 @@ def estimate_lens(sequence, cfg, work: Path, progress: bool = True, seed: int = 
     lens = Lens(lens.width, lens.height, lens.fx, lens.fy, lens.cx, lens.cy, lens.model, lens.dist)
     if (lens.width, lens.height) != (guess.width, guess.height):
         lens = lens.scaled(guess.width, guess.height)
-    info = {"model": MODEL, "mapper": mapper, "attempts": tried, "num_keyframes": int(len(keys)),
-            "registered": int(rec.num_reg_images()), "registered_ratio": float(rec.num_reg_images() / len(keys)),
-            "mean_reproj_error_px": float(rec.compute_mean_reprojection_error()),
-            "focal_guess_px": float(guess.fx), "focal_px": float(lens.fx), "k1": float(lens.dist[0]) if lens.dist else 0.0,
-            "k2": float(lens.dist[1]) if len(lens.dist) > 1 else 0.0, "lens": lens.to_dict()}
-    tmp = out.with_suffix(".tmp")
-    tmp.write_text(json.dumps({"fingerprint": fp, "lens": {**lens.to_dict(), "model": lens.model,
-                                                            "dist": list(lens.dist)}, "info": info}, indent=1))
-    tmp.replace(out)
-    return lens, info
+    return lens
+
+
+def sweep_focal(images, keys, guess: Camera, static, cfg, work: Path, progress: bool, seed: int) -> tuple[Camera, list]:
+    """A starting focal when nothing is known of it: self-calibration (incremental mapper)
+    from each horizontal FOV of SWEEP_FOV_DEG in turn on SWEEP_KEYFRAMES evenly spread
+    keyframes, until two starts converge to the same focal. Bundle adjustment need not
+    converge from a guess far from the truth; the attempt that registers the most
+    keyframes, then with the lowest reprojection error, gives its refined focal as the
+    guess of the full self-calibration."""
+    from cloudaug.poses.pipeline import _say
+    sub = keys[np.unique(np.linspace(0, len(keys) - 1, min(SWEEP_KEYFRAMES, len(keys))).round().astype(int))]
+    tried, best = [], None
+    for fov in SWEEP_FOV_DEG:
+        start = Camera.from_fov(guess.width, guess.height, fov)
+        res, _ = _calibrate(images, sub, start, static, cfg, work / f"fov{fov:g}", seed, ("incremental",))
+        row: dict = {"fov_deg": fov, "focal_start_px": float(start.fx), "registered": 0}
+        if res is not None:
+            rec = res[0]
+            lens = _lens_of(rec, work / f"fov{fov:g}", start)
+            row.update(registered=int(rec.num_reg_images()), focal_px=float(lens.fx),
+                       mean_reproj_error_px=float(rec.compute_mean_reprojection_error()))
+            score = (row["registered"], -row["mean_reproj_error_px"])
+            if best is None or score > best[0]:
+                best = (score, lens)
+        tried.append(row)
+        _say(progress, f"focal sweep: from {fov:g} deg (f = {start.fx:.0f} px): {row['registered']}/{len(sub)} "
+             f"keyframes" + (f", f = {row['focal_px']:.0f} px, {row['mean_reproj_error_px']:.2f} px error"
+                             if "focal_px" in row else ""))
+        # two starts that register 90 % and converge to one focal (within SWEEP_AGREE) settle it
+        good = [r["focal_px"] for r in tried if r["registered"] >= 0.9 * len(sub)]
+        if any(abs(a / b - 1) < SWEEP_AGREE for i, a in enumerate(good) for b in good[:i]):
+            break
+    if best is None or best[0][0] < max(8, 0.5 * len(sub)):
+        raise CloudaugError("self-calibration with no focal guess: no starting FOV of "
+                            f"{', '.join(f'{f:g}' for f in SWEEP_FOV_DEG)} deg gave a model; pass --fov DEGREES "
+                            "(a rough guess will do) or the intrinsics (intrinsics.json)")
+    lens = best[1]
+    f = 0.5 * (lens.fx + lens.fy)
+    return Camera(np.array([[f, 0, guess.cx], [0, f, guess.cy], [0, 0, 1]]), guess.width, guess.height), tried
 
 
 def apply_lens(sequence, lens: Lens) -> Camera:
