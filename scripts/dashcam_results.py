@@ -108,11 +108,11 @@ def figures(ds: Path, rec: Path) -> tuple[dict, dict]:
 
 
 # each handling step switched off in turn, the others on (--ablation)
-ABLATION = {
-    "no self-calibration (pinhole from --fov 100)": ["poses.self_calibrate=false"],
-    "no hood mask": ["frames.mask=null"],
-    "keyframes by frame count (no parallax rule, no stop handling)": ["poses.keyframe_min_parallax_px=0"],
+ABLATION = {          # cheapest first: each row reruns only the stages its step changes
     "no exposure compensation": ["depth.exposure_compensation=false"],
+    "keyframes by frame count (no parallax rule, no stop handling)": ["poses.keyframe_min_parallax_px=0"],
+    "no hood mask": ["frames.mask=null"],
+    "no self-calibration (pinhole from --fov 100)": ["poses.self_calibrate=false"],
 }
 
 
@@ -151,7 +151,6 @@ def main() -> None:
     if seconds is None:                  # reporting again: the generate time of the run that made it
         seconds = old.get("details", {}).get("generate_s")
     res, q = figures(ds, rec)
-    res["ratio_on_lane"] = old.get("ratio_on_lane")  # scripts/dashcam_closed_loop.py measures it; kept here
     sc = q.get("frames", {}).get("self_calibration", {})
     extra = {"frames": a.frames, "size": [w, h], "depth_steps": a.depth_steps, "work": str(work),
              "generate_s": round(seconds, 1) if seconds else None, "commands": cmds,
@@ -161,11 +160,12 @@ def main() -> None:
              "poses": {k: q["poses"].get(k) for k in ("stopped_frames", "moving_frames", "num_keyframes", "mapper",
                                                       "rot_err_deg", "scale_error_pct", "remedy", "warnings")},
              "synthesis": q.get("synthesis", {}).get("frames_dropped")}
-    if "ratio_on_lane" in old.get("details", {}):
-        extra["ratio_on_lane"] = old["details"]["ratio_on_lane"]
-    ablation = old.get("ablation", {})
+    report = {**res, "details": extra}
+    if old.get("ablation") and not a.ablation:
+        report["ablation"] = old["ablation"]
+    save(report)
     if a.ablation:
-        ablation = {}
+        report["ablation"] = {}
         for i, (name, off) in enumerate(ABLATION.items()):
             keys = {x.split("=")[0] for x in off}
             var_sets = [x for x in sets if x.split("=")[0] not in keys] + off
@@ -178,15 +178,23 @@ def main() -> None:
                 [x for s in var_sets for x in ("--set", s)]
             t = run(var_cmd) if not var_ds.exists() else None
             f, vq = figures(var_ds, rec)
-            ablation[name] = {**f, "sets": off, "generate_s": round(t, 1) if t else None,
-                              "mapper": vq["poses"].get("mapper"), "warnings": vq["poses"].get("warnings")}
+            report["ablation"][name] = {**f, "sets": off, "generate_s": round(t, 1) if t else None,
+                                        "mapper": vq["poses"].get("mapper"), "warnings": vq["poses"].get("warnings")}
             print(name, json.dumps(f), flush=True)
-    report = {**res, "details": extra}
-    if ablation:
-        report["ablation"] = ablation
-    (out / "dashcam.json").write_text(json.dumps(report, indent=2, default=float) + "\n")
-    write_md(report)
+            save(report)                     # row by row: a stopped run keeps what it measured
     print(json.dumps(res, indent=2))
+
+
+def save(report: dict) -> None:
+    """dashcam.json and dashcam.md; ratio_on_lane as dashcam_closed_loop.py last wrote it
+    (it may run at the same time)."""
+    path = ROOT / "docs" / "results" / "dashcam.json"
+    now = json.loads(path.read_text()) if path.is_file() else {}
+    report["ratio_on_lane"] = now.get("ratio_on_lane")
+    if "ratio_on_lane" in now.get("details", {}):
+        report["details"]["ratio_on_lane"] = now["details"]["ratio_on_lane"]
+    path.write_text(json.dumps(report, indent=2, default=float) + "\n")
+    write_md(report)
 
 
 def _cell(v) -> str:
