@@ -125,6 +125,9 @@ def main() -> None:
     ap.add_argument("--no-record", action="store_true", help="reuse WORK/rec")
     ap.add_argument("--no-generate", action="store_true", help="report on WORK/dashcam.zarr as it is")
     ap.add_argument("--ablation", action="store_true", help="also generate with each handling step off")
+    ap.add_argument("--steps", default=None,
+                    help="with --ablation: only these rows of ABLATION (0-based, comma-separated), e.g. to run "
+                         "rows in two processes at once")
     a = ap.parse_args()
     w, h = (int(x) for x in a.size.split("x"))
     work = a.work
@@ -166,7 +169,10 @@ def main() -> None:
     save(report)
     if a.ablation:
         report["ablation"] = {}
+        steps = {int(x) for x in a.steps.split(",")} if a.steps else set(range(len(ABLATION)))
         for i, (name, off) in enumerate(ABLATION.items()):
+            if i not in steps:
+                continue
             keys = {x.split("=")[0] for x in off}
             var_sets = [x for x in sets if x.split("=")[0] not in keys] + off
             var_ds, var_work = work / f"ablation{i}.zarr", work / f"ablation{i}.work"
@@ -187,10 +193,13 @@ def main() -> None:
 
 def save(report: dict) -> None:
     """dashcam.json and dashcam.md; ratio_on_lane as dashcam_closed_loop.py last wrote it
-    (it may run at the same time)."""
+    and ablation rows another run (--steps) wrote (either may run at the same time)."""
     path = ROOT / "docs" / "results" / "dashcam.json"
     now = json.loads(path.read_text()) if path.is_file() else {}
     report["ratio_on_lane"] = now.get("ratio_on_lane")
+    if "ablation" in report:          # rows another process (--steps) measured stay
+        report["ablation"] = {k: (report["ablation"].get(k) or now.get("ablation", {}).get(k)) for k in ABLATION
+                              if k in report["ablation"] or k in now.get("ablation", {})}
     if "ratio_on_lane" in now.get("details", {}):
         report["details"]["ratio_on_lane"] = now["details"]["ratio_on_lane"]
     path.write_text(json.dumps(report, indent=2, default=float) + "\n")
