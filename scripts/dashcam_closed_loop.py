@@ -55,11 +55,13 @@ def main() -> None:
     models = []
     for seed in out["seeds"]:
         model = work / f"closed_loop-seed{seed}.pt"
-        train = CLI + ["train", str(ds), "--out", str(model), "--profile", "fast", "--epochs", "15",
+        partial = model.with_name(model.stem + ".training.pt")     # the trainer saves its best so far as it goes:
+        train = CLI + ["train", str(ds), "--out", str(partial), "--profile", "fast", "--epochs", "15",
                        "--patience", "15", "--seed", str(seed), "--quiet"]
-        cmds["train"] = " ".join(["cloudaug"] + train[3:])
+        cmds["train"] = " ".join(["cloudaug"] + train[3:]).replace(str(partial), str(model))
         if not model.exists():
             run(train)
+            partial.replace(model)                                 # ... only a finished model takes the name
         models.append(model)
     from cloudaug.stats import bootstrap_summary
     for town in a.towns.split(","):
