@@ -63,6 +63,13 @@ def main() -> None:
             run(train)
             partial.replace(model)                                 # ... only a finished model takes the name
         models.append(model)
+    import torch
+    out["models"] = {}
+    for model in models:      # what training did (a model stopped early says so: "partial")
+        m = torch.load(model, map_location="cpu", weights_only=False).get("metrics", {})
+        out["models"][model.name] = {"epochs_run": len(m.get("history", [])), "best_epoch": m.get("best_epoch"),
+                                     "partial": bool(m.get("partial", False)),
+                                     "val_mae_m": min((h["val_mae_m"] for h in m.get("history", [])), default=None)}
     from cloudaug.stats import bootstrap_summary
     for town in a.towns.split(","):
         per_seed = []
@@ -109,6 +116,10 @@ over every unseen start, mean over seeds and starts with the two-level bootstrap
 | town | ratio on lane | per start (mean over seeds) | per seed |
 |---|---|---|---|
 {rows}
+
+Training (from each checkpoint): {"; ".join(f"{k}: {v['epochs_run']} epochs run, best epoch {v['best_epoch']}, "
+                                           f"val MAE {v['val_mae_m']:.3f} m" + (" (stopped before the last epoch)"
+                                           if v["partial"] else "") for k, v in out["models"].items())}.
 """)
 
 
