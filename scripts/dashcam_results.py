@@ -223,6 +223,11 @@ def write_md(report: dict) -> None:
     rol_note = (f"ratio_on_lane is the mean over {', '.join(rol['towns'])} and seeds "
                 f"{', '.join(map(str, rol['seeds']))}, from `dashcam_closed_loop.md`; it was measured for "
                 "the full handling only." if rol else "ratio_on_lane was not measured.")
+    abl_rows = report.get("ablation", {})
+    runs_note = "".join(f"{name}: {r['mapper']} mapper, generate {r['generate_s']} s. " for name, r in abl_rows.items()
+                        if r.get("generate_s")) + ("Not run: " + "; ".join(k for k in ABLATION if k not in abl_rows)
+                                                   + " (`--steps`). " if abl_rows and len(abl_rows) < len(ABLATION)
+                                                   else "")
     (ROOT / "docs" / "results" / "dashcam.md").write_text(f"""# Dash-cam recording (issue 16)
 
 Made by `OMP_NUM_THREADS=1 MKL_NUM_THREADS=1 nice -n 10 python scripts/dashcam_results.py --work {d['work']}
@@ -240,7 +245,7 @@ the full run's work folder, so only the stages that step changes run again.
 |---|{'---|' * len(KEYS)}
 {table}
 
-{rol_note} Details (self-calibration, hood, stops, each run's settings): `dashcam.json`.
+{rol_note} {runs_note}Details (self-calibration, hood, stops, each run's settings): `dashcam.json`.
 """)
 
 
