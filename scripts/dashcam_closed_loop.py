@@ -63,10 +63,10 @@ def main() -> None:
             run(train)
             partial.replace(model)                                 # ... only a finished model takes the name
         models.append(model)
-    import torch
+    from cloudaug.model.checkpoint import load_checkpoint
     out["models"] = {}
     for model in models:      # what training did (a model stopped early says so: "partial")
-        m = torch.load(model, map_location="cpu", weights_only=False).get("metrics", {})
+        m = load_checkpoint(model).get("metrics", {})
         out["models"][model.name] = {"epochs_run": len(m.get("history", [])), "best_epoch": m.get("best_epoch"),
                                      "partial": bool(m.get("partial", False)),
                                      "val_mae_m": min((h["val_mae_m"] for h in m.get("history", [])), default=None)}
