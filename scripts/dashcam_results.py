@@ -144,8 +144,11 @@ def main() -> None:
     ds = work / "dashcam.zarr"
     sets = ["poses.self_calibrate=true", "frames.mask=auto", "poses.keyframe_min_parallax_px=1",
             "depth.exposure_compensation=true", f"depth.steps={a.depth_steps}"]
-    cmd = cli + ["generate", str(rec / "drive.mp4"), "--out", str(ds), "--fov", "100", "--size", f"{w}x{h}",
-                 "--overwrite"] + [x for s in sets for x in ("--set", s)]
+    def generate_cmd(out: Path, sets: list[str], *work_dir: str) -> list[str]:   # the full run's and each row's
+        return cli + ["generate", str(rec / "drive.mp4"), "--out", str(out), *work_dir, "--fov", "100",
+                      "--size", f"{w}x{h}", "--overwrite"] + [x for s in sets for x in ("--set", s)]
+
+    cmd = generate_cmd(ds, sets)
     env = " ".join(f"{k}={os.environ[k]}" for k in ("OMP_NUM_THREADS", "MKL_NUM_THREADS") if k in os.environ)
     cmds["generate"] = (env + " " if env else "") + " ".join(["cloudaug"] + cmd[3:])
     seconds = None if a.no_generate else run(cmd)
@@ -179,10 +182,9 @@ def main() -> None:
             if not var_work.exists():   # the full run's caches: only what this step changes runs again
                 shutil.copytree(work / "dashcam.zarr.work", var_work,
                                 ignore=shutil.ignore_patterns("parts", "clouds-*", "*.lock"))
-            var_cmd = cli + ["generate", str(rec / "drive.mp4"), "--out", str(var_ds), "--work", str(var_work),
-                             "--fov", "100", "--size", f"{w}x{h}", "--overwrite"] + \
-                [x for s in var_sets for x in ("--set", s)]
-            t = run(var_cmd) if not var_ds.exists() else None
+            var_cmd = generate_cmd(var_ds, var_sets, "--work", str(var_work))
+            # reporting again: the generate time of the run that made the row
+            t = run(var_cmd) if not var_ds.exists() else old.get("ablation", {}).get(name, {}).get("generate_s")
             f, vq = figures(var_ds, rec)
             report["ablation"][name] = {**f, "sets": off, "generate_s": round(t, 1) if t else None,
                                         "mapper": vq["poses"].get("mapper"), "warnings": vq["poses"].get("warnings")}
