@@ -117,6 +117,21 @@ def test_training_is_deterministic_for_a_seed(tmp_path):
     assert a.metrics["val_loss"] == b.metrics["val_loss"]
 
 
+@pytest.mark.parametrize("native, asked, used", [(False, None, False), (True, None, True), (False, True, True),
+                                                 (True, False, False)])
+def test_bf16_autocast_only_where_the_cpu_has_it_unless_asked(tmp_path, monkeypatch, native, asked, used):
+    # emulated bf16 ran the fast profile 7.5x slower than fp32 on an AVX2 CPU: the default
+    # follows the device, an explicit choice wins, and the checkpoint records what ran
+    import cloudaug.model.train as tr
+    monkeypatch.setattr(tr, "native_bf16", lambda device: native)
+    seen = []
+    real = tr._autocast
+    monkeypatch.setattr(tr, "_autocast", lambda device, enabled: seen.append(enabled) or real(device, enabled))
+    res = _train(tmp_path, epochs=1, train_extra={} if asked is None else {"bf16": asked})
+    assert seen and set(seen) == {used}
+    assert load_checkpoint(res.path)["train_config"]["bf16"] is used
+
+
 def test_weight_ema_is_what_validation_and_the_checkpoint_use(tmp_path):
     """With a decay near 1 the average stays at the weights after the first optimiser step,
     i.e. next to the initial net (one Adam step moves a weight by about the learning rate),

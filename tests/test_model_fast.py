@@ -50,7 +50,7 @@ def test_paper_profile_uses_the_critical_path():
     from cloudaug.model.train import get_model_profile
     p = get_model_profile("paper")
     assert p.model.mlp == (64, 64, 64, 128, 1024) and p.model.head == (512, 256) and p.train.num_points == 4096
-    assert p.train.critical_points and p.train.bf16 and PointNet(p.model).pointwise
+    assert p.train.critical_points and p.train.bf16 is None and PointNet(p.model).pointwise   # bf16 where native
 
 
 def test_critical_pool_matches_within_bf16_tolerance():

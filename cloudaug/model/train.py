@@ -40,7 +40,9 @@ class TrainConfig:
     weight_decay: float = 0.0
     min_lr_ratio: float = 0.05  # cosine schedule from lr down to lr * min_lr_ratio
     patience: int = 3           # early stopping: epochs without a better val loss
-    bf16: bool = True           # bf16 autocast for the forward pass (CPU AVX-512/AMX, CUDA)
+    bf16: bool | None = None    # bf16 autocast for the forward pass; None = where the device computes
+                                # bf16 natively (native_bf16): emulated bf16 on an AVX2 CPU ran the
+                                # fast profile 7.5x slower than fp32
     critical_points: bool = True  # max-pool gradient through the argmax points only (exact, faster;
                                   # PointNet.critical_points); False = plain dense autograd
     mirror: bool = False        # augmentation: mirror x (points x -> -x, dx -> -dx), p = 0.5
@@ -223,6 +225,17 @@ def _train_sampler(ds: Dataset, seed: int):
 
 # --------------------------------------------------------------------------- loop
 
+def native_bf16(device: str) -> bool:
+    """Whether `device` computes bf16 natively: a CPU with AVX-512-bf16 / AMX (oneDNN's
+    check), a CUDA GPU that supports it. Elsewhere bf16 autocast is emulated, and slower than fp32."""
+    dev = torch.device(device)
+    if dev.type == "cuda":
+        return torch.cuda.is_available() and torch.cuda.is_bf16_supported()
+    if dev.type == "cpu":
+        return bool(torch.backends.mkldnn.is_available() and torch.ops.mkldnn._is_mkldnn_bf16_supported())
+    return False
+
+
 def _autocast(device: str, enabled: bool):
     dev = torch.device(device).type
     return torch.autocast(dev, dtype=torch.bfloat16, enabled=enabled)
@@ -230,8 +243,10 @@ def _autocast(device: str, enabled: bool):
 
 @torch.no_grad()
 def evaluate_pointnet(model: PointNet, loader: DataLoader, num_points: int, alpha: float, seed: int,
-             device: str = "cpu", bf16: bool = True) -> dict:
-    """MSE and MAE of Δx (m) and MAE of δ = atan(α Δx) (rad) over a loader, eval mode."""
+             device: str = "cpu", bf16: bool | None = None) -> dict:
+    """MSE and MAE of Δx (m) and MAE of δ = atan(α Δx) (rad) over a loader, eval mode
+    (bf16 autocast None = where native, as in training)."""
+    bf16 = native_bf16(device) if bf16 is None else bf16
     was = model.training
     model.eval()
     gen = torch.Generator().manual_seed(seed)  # the same point subsets every epoch
@@ -331,6 +346,7 @@ def train_pointnet(
         mcfg.out_scale = auto_out_scale(train_labels(train_ds), mcfg.out_scale)
     alpha = labels_cfg.resolved_alpha()
     device = tcfg.device
+    bf16 = tcfg.bf16 = native_bf16(device) if tcfg.bf16 is None else bool(tcfg.bf16)   # the checkpoint says which
     say = log or (lambda s: None)
 
     if tcfg.threads:
@@ -407,7 +423,7 @@ def train_pointnet(
                 pts = depth_error_augment(pts, tcfg.scale_jitter, tcfg.depth_noise, aug_gen)
             pts, dx = pts.to(device), dx.to(device)
             sched.apply()
-            with _autocast(device, tcfg.bf16):
+            with _autocast(device, bf16):
                 pred = model(pts)
             loss = torch.mean((pred.float() - dx) ** 2)
             if mcfg.feature_transform:
@@ -427,7 +443,7 @@ def train_pointnet(
 
     def validate() -> dict:
         assert val_loader is not None                  # fit calls it only with a val split
-        v = evaluate_pointnet(kept, val_loader, tcfg.num_points, alpha, tcfg.seed + 3, device, tcfg.bf16)
+        v = evaluate_pointnet(kept, val_loader, tcfg.num_points, alpha, tcfg.seed + 3, device, bf16)
         return {"val_loss": v["loss"], "val_mae_m": v["mae_m"], "val_mae_steer_rad": v["mae_steer_rad"]}
 
     def fmt(rec: dict) -> str:
@@ -441,7 +457,7 @@ def train_pointnet(
 
     say(f"train: profile {profile} ({MODEL_PROFILES[profile].note}); {_size(train_ds)} train / "
         f"{_size(val_ds) if val_ds is not None else 0} val samples, {tcfg.num_points} points, "
-        f"batch {bs}, {tcfg.epochs} epochs, bf16 {'on' if tcfg.bf16 else 'off'}, output bound ±{mcfg.out_scale:g} m"
+        f"batch {bs}, {tcfg.epochs} epochs, bf16 {'on' if bf16 else 'off'}, output bound ±{mcfg.out_scale:g} m"
         + (f", weight EMA {tcfg.ema_decay:g}" if ema is not None else ""))
     res = fit(kept, tcfg.epochs, tcfg.patience, train_epoch, validate if val_loader is not None else None,
               on_best=on_best, log=say, fmt=fmt)
@@ -460,7 +476,7 @@ def train_pointnet(
     }
     if test_ds is not None:
         t = evaluate_pointnet(kept, DataLoader(test_ds, batch_size=eval_bs), tcfg.num_points, alpha, tcfg.seed + 4,
-                              device, tcfg.bf16)
+                              device, bf16)
         metrics.update(test_loss=t["loss"], test_mae_m=t["mae_m"], test_mae_steer_rad=t["mae_steer_rad"],
                        test_samples=t["n"])
     metrics = {k: v for k, v in metrics.items() if v is not None}
