@@ -58,7 +58,7 @@ class ConvPointNet(PointNet):
 
 # name -> (model overrides, bf16, critical points); norm None = ConvPointNet
 VARIANTS = {
-    "linear_ln_bnhead_bf16_critical": ({"norm": "layer", "head_norm": "batch"}, True, True),  # paper default
+    "linear_ln_bnhead_bf16_critical": ({"norm": "layer", "head_norm": "batch"}, True, True),  # default with native bf16
     "linear_ln_bnhead_bf16_dense": ({"norm": "layer", "head_norm": "batch"}, True, False),    # same function
     "linear_ln_bnhead_fp32_critical": ({"norm": "layer", "head_norm": "batch"}, False, True),
     "linear_ln_bf16_critical": ({"norm": "layer", "head_norm": "layer"}, True, True),

@@ -120,7 +120,7 @@ def test_training_is_deterministic_for_a_seed(tmp_path):
 @pytest.mark.parametrize("native, asked, used", [(False, None, False), (True, None, True), (False, True, True),
                                                  (True, False, False)])
 def test_bf16_autocast_only_where_the_cpu_has_it_unless_asked(tmp_path, monkeypatch, native, asked, used):
-    # emulated bf16 ran the fast profile 7.5x slower than fp32 on an AVX2 CPU: the default
+    # emulated bf16 ran the fast profile 7.6x slower than fp32 on an AVX2 CPU: the default
     # follows the device, an explicit choice wins, and the checkpoint records what ran
     import cloudaug.model.train as tr
     monkeypatch.setattr(tr, "native_bf16", lambda device: native)

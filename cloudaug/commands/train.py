@@ -24,7 +24,7 @@ from cloudaug import CloudaugError
 @click.option("--seed", type=int, default=0, show_default=True)
 @click.option("--patience", type=int, default=None, help="Early stopping: epochs without a better val loss.")
 @click.option("--points", "num_points", type=int, default=None, help="Points per cloud fed to the net.")
-@click.option("--bf16/--no-bf16", default=None, help="bf16 autocast (default on for pointnet).")
+@click.option("--bf16/--no-bf16", default=None, help="bf16 autocast (default: on where the CPU/GPU computes bf16 natively).")
 @click.option("--mirror/--no-mirror", default=None, help="Mirror augmentation (x -> -x, label negated).")
 @click.option("--scale-jitter", type=click.FloatRange(0, 0.5), default=None,
               help="Scale each training cloud by a factor in [1-j, 1+j] (the depth network's scale error).")

@@ -42,7 +42,7 @@ class TrainConfig:
     patience: int = 3           # early stopping: epochs without a better val loss
     bf16: bool | None = None    # bf16 autocast for the forward pass; None = where the device computes
                                 # bf16 natively (native_bf16): emulated bf16 on an AVX2 CPU ran the
-                                # fast profile 7.5x slower than fp32
+                                # fast profile 7.6x slower than fp32 (docs/results/model_speed.md)
     critical_points: bool = True  # max-pool gradient through the argmax points only (exact, faster;
                                   # PointNet.critical_points); False = plain dense autograd
     mirror: bool = False        # augmentation: mirror x (points x -> -x, dx -> -dx), p = 0.5
