@@ -305,6 +305,7 @@ class _Recorder:
 
     def __init__(self, camera):
         self.camera, self.calls, self.resets = camera, [], 0
+        self.static = None
 
     def reset(self):
         self.resets += 1
@@ -334,6 +335,9 @@ def test_closed_loop_policy_sees_undistorted_frames_without_hood_depth(town):
     hood = cv2.resize(view.mask_pinhole.astype(np.uint8), (160, 48), interpolation=cv2.INTER_NEAREST) > 0
     assert np.all(depth[hood] == 0) and hood.any()
     assert np.isclose(depth, want, rtol=1e-3).mean() > 0.99
+    # a policy that predicts its own depth gets the hood as pixels that give no cloud point
+    assert inner.static.shape == (48, 160) and inner.static[hood].mean() > 0.95
+    assert not inner.static[:30].any()                 # the road above the hood stays
     # the image handed on is the undistorted frame: the pinhole render's crop, up to noise and blur
     rgb_r, _ = view.renderer.render(T)
     x0, y0 = view.cameras.crop

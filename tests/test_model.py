@@ -211,6 +211,24 @@ def test_steerer_on_a_road_frame_returns_a_bounded_command(trained):
     assert math.isfinite(steerer(rgb.astype(np.float32) / 255.0, depth))
 
 
+def test_steerer_static_pixels_give_no_cloud_point(trained):
+    steerer = load_policy(trained.path, depth="gt")
+    cam = Camera.from_dict(load_checkpoint(trained.path)["camera"])
+    big = cam.scaled(2 * cam.width, 2 * cam.height)        # handed in at twice the training size
+    rgb, depth = _road_frame(big)
+    hood = np.zeros(depth.shape, bool)
+    hood[int(0.75 * big.height):] = True                  # the bottom quarter: a hood
+    steerer(rgb, depth)
+    n_all = steerer.last["n_valid"]
+    steerer.static = hood
+    pts, n = steerer.cloud(rgb, depth)
+    v = pts[:, 1] / pts[:, 2] * cam.fy + cam.cy            # rows at the training size
+    assert 0 < n < n_all and v.max() < 0.75 * cam.height + 1
+    steerer.static = hood[:-2]
+    with pytest.raises(CloudaugError, match="static"):
+        steerer.cloud(rgb, depth)
+
+
 def test_steerer_clips_to_the_vehicle_limit_and_uses_depth_model(trained):
     ck = load_checkpoint(trained.path)
     steerer = Steerer.from_checkpoint(ck, depth="gt")

@@ -93,6 +93,11 @@ class Steerer:
         self.threads = threads
         self.name = "pointnet"
         self.last: dict = {}
+        # (H, W) bool pixels of the frames handed in that never give a cloud point, as
+        # generate's frames.mask: a car's hood, an undistorted frame's blank border. With
+        # self-supervised depth they get a depth like any pixel, and their edges would put
+        # points the net never saw in training (DashcamPolicy sets it)
+        self.static: np.ndarray | None = None
 
     def reset(self) -> None:
         """Start of an episode (called by cloudaug.sim.evaluate): re-seed the resampling."""
@@ -149,6 +154,9 @@ class Steerer:
         if d.shape != rgb.shape[:2]:
             raise CloudaugError(f"depth map {d.shape} does not match the frame {rgb.shape[:2]}")
         H, W = rgb.shape[:2]
+        static = self.static
+        if static is not None and static.shape != (H, W):
+            raise CloudaugError(f"Steerer.static is {static.shape[1]}x{static.shape[0]}, the frame {W}x{H}")
         cam = self.camera
         if cam is None:
             raise CloudaugError("Steerer has no camera: the checkpoint stores none, pass camera=Camera(...)")
@@ -162,7 +170,9 @@ class Steerer:
             rgb = cv2.resize(rgb, (fw, fh), interpolation=cv2.INTER_AREA)
             d = cv2.resize(d, (fw, fh), interpolation=cv2.INTER_NEAREST)
             cam = cam.scaled(fw, fh)
-        pts = frame_cloud(d, rgb, cam, self.clouds_cfg)
+            if static is not None:
+                static = cv2.resize(static.astype(np.uint8), (fw, fh), interpolation=cv2.INTER_NEAREST) > 0
+        pts = frame_cloud(d, rgb, cam, self.clouds_cfg, static)
         return resample(pts, self.num_points, self.rng)
 
     @torch.inference_mode()

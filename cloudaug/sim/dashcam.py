@@ -476,7 +476,9 @@ class DashcamPolicy:
     aspect), the depth handed in (z-depth of `depth_camera`, the simulator's pinhole view)
     is moved into that lens's pinhole (a homography: same centre, no rotation), the hood
     (`hood`, a mask of the distorted frame) and the pixels from outside the frame get no
-    depth, and both are resized to the inner policy's camera before it is called."""
+    depth, and both are resized to the inner policy's camera before it is called. An inner
+    policy with a `static` mask (the Steerer) gets those pixels there too, so they give no
+    cloud point even where it predicts depth itself (self-supervised)."""
 
     def __init__(self, inner, lens: Lens, depth_camera: Camera | None = None, hood: np.ndarray | None = None,
                  balance: float = 0.0):
@@ -500,6 +502,8 @@ class DashcamPolicy:
         self.blank = blank
         inner_cam = getattr(self.inner, "camera", None)
         self.out_size = (inner_cam.width, inner_cam.height) if inner_cam is not None else (W, H)
+        if hasattr(self.inner, "static"):   # a Steerer: no cloud point there, whatever depth it uses
+            self.inner.static = cv2.resize(blank.astype(np.uint8), self.out_size, interpolation=cv2.INTER_NEAREST) > 0
         self._key = (W, H)
 
     def __call__(self, rgb: np.ndarray, depth: np.ndarray | None = None, T_wc: np.ndarray | None = None) -> float:
