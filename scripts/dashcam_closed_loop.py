@@ -110,7 +110,8 @@ The dataset is the one of `dashcam.md` (600 frames of 30-fps dash-cam video of t
 intrinsics.json, self-calibrated lens, automatic hood mask, COLMAP poses, self-supervised
 depth), synthesised again with the settings above. The policy drives from dash-cam frames
 (distorted, hood, exposure drift, noise, motion blur, 30 fps) and undistorts them with the
-lens the dataset estimated; depth from the dataset's self-supervised network. Ratio on lane
+lens the dataset estimated; depth from the dataset's self-supervised network; the hood and
+the blank border give no cloud point (the Steerer's static mask), as in the training clouds. Ratio on lane
 over every unseen start, mean over seeds and starts with the two-level bootstrap 95 % interval.
 
 | town | ratio on lane | per start (mean over seeds) | per seed |
