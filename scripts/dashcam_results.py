@@ -167,11 +167,8 @@ def main() -> None:
                                                       "rot_err_deg", "scale_error_pct", "remedy", "warnings")},
              "synthesis": q.get("synthesis", {}).get("frames_dropped")}
     report = {**res, "details": extra}
-    if old.get("ablation") and not a.ablation:
-        report["ablation"] = old["ablation"]
     save(report)
     if a.ablation:
-        report["ablation"] = {}
         steps = {int(x) for x in a.steps.split(",")} if a.steps else set(range(len(ABLATION)))
         for i, (name, off) in enumerate(ABLATION.items()):
             if i not in steps:
@@ -186,7 +183,7 @@ def main() -> None:
             # reporting again: the generate time of the run that made the row
             t = run(var_cmd) if not var_ds.exists() else old.get("ablation", {}).get(name, {}).get("generate_s")
             f, vq = figures(var_ds, rec)
-            report["ablation"][name] = {**f, "sets": off, "generate_s": round(t, 1) if t else None,
+            report.setdefault("ablation", {})[name] = {**f, "sets": off, "generate_s": round(t, 1) if t else None,
                                         "mapper": vq["poses"].get("mapper"), "warnings": vq["poses"].get("warnings")}
             print(name, json.dumps(f), flush=True)
             save(report)                     # row by row: a stopped run keeps what it measured
@@ -198,14 +195,16 @@ def save(report: dict) -> None:
     and ablation rows another run (--steps) wrote (either may run at the same time)."""
     path = ROOT / "docs" / "results" / "dashcam.json"
     now = json.loads(path.read_text()) if path.is_file() else {}
-    report["ratio_on_lane"] = now.get("ratio_on_lane")
-    if "ablation" in report:          # rows another process (--steps) measured stay
-        report["ablation"] = {k: (report["ablation"].get(k) or now.get("ablation", {}).get(k)) for k in ABLATION
-                              if k in report["ablation"] or k in now.get("ablation", {})}
+    out = {**report, "ratio_on_lane": now.get("ratio_on_lane")}
+    # the rows this run measured, and every other row as it is on disk (another --steps run's)
+    mine, disk = report.get("ablation", {}), now.get("ablation", {})
+    out["ablation"] = {k: mine.get(k) or disk.get(k) for k in ABLATION if k in mine or k in disk}
+    if not out["ablation"]:
+        del out["ablation"]
     if "ratio_on_lane" in now.get("details", {}):
-        report["details"]["ratio_on_lane"] = now["details"]["ratio_on_lane"]
-    path.write_text(json.dumps(report, indent=2, default=float) + "\n")
-    write_md(report)
+        out["details"] = {**report["details"], "ratio_on_lane": now["details"]["ratio_on_lane"]}
+    path.write_text(json.dumps(out, indent=2, default=float) + "\n")
+    write_md(out)
 
 
 def _cell(v) -> str:
