@@ -146,13 +146,16 @@ class TrajectoriesConfig:
 class LabelsConfig:
     lookahead_m: float = ranged(5.0, gt=0)   # path distance to the target on the reference trajectory
     alpha: float = ranged(0.5, gt=0)         # steering gain: delta = atan(alpha * dx)
-    wheelbase_m: float | None = ranged(None, gt=0)  # if set, alpha = 2 L / lookahead^2 (pure pursuit)
+    wheelbase_m: float | None = ranged(None, gt=0)  # if set, alpha = 2 W / (L^2 + 2 a L) (pure pursuit)
     max_steer_rad: float = ranged(0.6, gt=0, le=math.pi / 2)
+    # a: the camera's distance ahead of the rear axle; with wheelbase_m it enters alpha
+    # (labels.pure_pursuit_alpha). 0 keeps the alpha of datasets made before it existed
+    camera_ahead_m: float = ranged(0.0, ge=0, since="0.2")
 
     def resolved_alpha(self) -> float:
         if self.wheelbase_m is not None:
             from cloudaug.labels import pure_pursuit_alpha
-            return pure_pursuit_alpha(self.wheelbase_m, self.lookahead_m)
+            return pure_pursuit_alpha(self.wheelbase_m, self.lookahead_m, self.camera_ahead_m)
         return float(self.alpha)
 
 
@@ -437,6 +440,7 @@ def read_yaml_mapping(path: Path, what: str = "config file") -> dict:
 VEHICLE_SCALED: dict[str, int] = {
     "trajectories.min_offset": 1, "trajectories.max_offset": 1, "trajectories.reach_margin_m": 1,
     "trajectories.min_prior_distance": 1, "clouds.max_depth": 1, "labels.lookahead_m": 1, "labels.alpha": -1,
+    "labels.camera_ahead_m": 1,
     "poses.camera_height_m": 1, "depth.camera_height_m": 1, "depth.range_scale": 1,
 }
 

@@ -13,9 +13,22 @@ import numpy as np
 from cloudaug.geometry import se3_inverse
 
 
-def pure_pursuit_alpha(wheelbase_m: float, lookahead_m: float) -> float:
-    """α for δ = atan(α·Δx) that equals pure pursuit: δ = atan(2 L sin η / l_d), sin η = Δx / l_d."""
-    return 2.0 * wheelbase_m / lookahead_m ** 2
+def pursuit_curvature_gain(lookahead_m: float, camera_ahead_m: float = 0.0) -> float:
+    """g in κ = g·Δx: the curvature (1/m) of the path that keeps a car on the reference
+    when the label's target is `lookahead_m` of path ahead of a camera `camera_ahead_m` in
+    front of the rear axle (the point a car turns about). On a circle of radius R the
+    camera's heading is the rear axle's tangent, turned by a/R from its own path's
+    tangent, so it sees the target at Δx ≈ (L²/2 + a·L)/R: g = 2/(L² + 2aL). With a = 0
+    this is pure pursuit, 2/L². Ignoring a (the camera ahead of the axle) oversteers: by
+    (L² + 2aL)/L², 1.5x for a car's a = 1.25 m and L = 5 m, and the car cuts every bend
+    (docs/architecture.md)."""
+    return 2.0 / (lookahead_m ** 2 + 2.0 * camera_ahead_m * lookahead_m)
+
+
+def pure_pursuit_alpha(wheelbase_m: float, lookahead_m: float, camera_ahead_m: float = 0.0) -> float:
+    """α for δ = atan(α·Δx) that steers a car of wheelbase W along the reference:
+    δ = atan(W·κ), κ = pursuit_curvature_gain(L, a)·Δx (a = 0: pure pursuit, 2W/L²)."""
+    return wheelbase_m * pursuit_curvature_gain(lookahead_m, camera_ahead_m)
 
 
 def steering_from_dx(dx: np.ndarray, alpha: float, max_steer: float | None = None) -> np.ndarray:

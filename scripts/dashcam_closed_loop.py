@@ -3,7 +3,7 @@
 frames → docs/results/dashcam_closed_loop.{md,json}, and `ratio_on_lane` in dashcam.json.
 
     python scripts/dashcam_closed_loop.py --work /tmp/dashcam [--seeds 0,1,2] [--towns town01,town02]
-        [--set trajectories.yaw_deg=[-6,6]]
+        [--set trajectories.yaw_deg=[-6,6]] [--steering dataset,vehicle]
 
 Needs WORK from `scripts/dashcam_results.py` (the recording WORK/rec, the dataset's work
 folder WORK/dashcam.zarr.work with its poses and self-supervised depth network). Then:
@@ -12,7 +12,10 @@ folder WORK/dashcam.zarr.work with its poses and self-supervised depth network).
 2. `cloudaug train --profile fast` one PointNet per seed (15 epochs, patience 15);
 3. `cloudaug sim eval MODEL --camera dashcam --depth selfsup` on every unseen start of each
    town: the policy gets distorted frames with hood, exposure drift, noise and blur at 30 fps
-   and undistorts them with the lens the dataset estimated.
+   and undistorts them with the lens the dataset estimated; `--steering` as in sim eval (each
+   mode listed is a row; dashcam.json takes the last): `dataset` steers atan(α·Δx) with the
+   dataset's α, `vehicle` atan(W·κ) for the simulated car, whose camera sits 1.25 m ahead of
+   its rear axle.
 """
 from __future__ import annotations
 
@@ -40,6 +43,7 @@ def main() -> None:
     ap.add_argument("--seeds", default="0,1,2")
     ap.add_argument("--towns", default="town01,town02")
     ap.add_argument("--set", dest="sets", action="append", default=[], help="extra generate --set values")
+    ap.add_argument("--steering", default="vehicle", help="sim eval --steering modes, comma-separated")
     a = ap.parse_args()
     work, rec = a.work, a.work / "rec"
     old = json.loads((ROOT / "docs" / "results" / "dashcam.json").read_text())["details"]["commands"]["generate"]
@@ -51,7 +55,8 @@ def main() -> None:
         run(gen)
     depth_model = work / "dashcam.zarr.work" / "depth" / "depth_model.pt"
     cmds = {"generate": " ".join(["cloudaug"] + gen[3:])}
-    out: dict = {"dataset": str(ds), "sets": sets, "seeds": [int(s) for s in a.seeds.split(",")], "towns": {}}
+    out: dict = {"dataset": str(ds), "sets": sets, "seeds": [int(s) for s in a.seeds.split(",")], "towns": {},
+                 "steering": a.steering.split(",")}
     models = []
     for seed in out["seeds"]:
         model = work / f"closed_loop-seed{seed}.pt"
@@ -72,39 +77,43 @@ def main() -> None:
                                      "val_mae_m": min((h["val_mae_m"] for h in m.get("history", [])), default=None)}
     from cloudaug.stats import bootstrap_summary
     for town in a.towns.split(","):
-        per_seed = []
-        for model in models:
-            f = model.with_suffix(f".{town}.json")
-            ev = CLI + ["sim", "eval", str(model), "--town", town, "--camera", "dashcam", "--dashcam-config",
-                        str(work / "dashcam.yaml"), "--depth", "selfsup", "--depth-model", str(depth_model), "--json"]
-            cmds["eval"] = " ".join(["cloudaug"] + ev[3:])
-            if not f.exists():
-                f.write_text(run(ev, capture=True))
-            per_seed.append([e["ratio_on_lane"] for e in json.loads(f.read_text())["episodes"]])
-        out["towns"][town] = bootstrap_summary(np.array(per_seed))
-        print(town, out["towns"][town]["mean"], out["towns"][town]["ci95"], flush=True)
+        for steering in out["steering"]:
+            per_seed = []
+            for model in models:
+                f = model.with_suffix(f".{town}.json" if steering == "dataset" else f".{town}.{steering}.json")
+                ev = CLI + ["sim", "eval", str(model), "--town", town, "--camera", "dashcam", "--dashcam-config",
+                            str(work / "dashcam.yaml"), "--depth", "selfsup", "--depth-model", str(depth_model),
+                            "--steering", steering, "--json"]
+                cmds["eval"] = " ".join(["cloudaug"] + ev[3:])
+                if not f.exists():
+                    f.write_text(run(ev, capture=True))
+                per_seed.append([e["ratio_on_lane"] for e in json.loads(f.read_text())["episodes"]])
+            out["towns"].setdefault(town, {})[steering] = bootstrap_summary(np.array(per_seed))
+            x = out["towns"][town][steering]
+            print(town, steering, x["mean"], x["ci95"], flush=True)
     out["commands"] = cmds
     res = ROOT / "docs" / "results"
     (res / "dashcam_closed_loop.json").write_text(json.dumps(out, indent=2) + "\n")
     # dashcam.json's one figure: the mean over the towns' starts and seeds
     dash = json.loads((res / "dashcam.json").read_text())
-    dash["ratio_on_lane"] = float(np.mean([x["mean"] for x in out["towns"].values()]))
-    dash["details"]["ratio_on_lane"] = {"towns": {t: x["mean"] for t, x in out["towns"].items()},
-                                        "seeds": out["seeds"], "from": "dashcam_closed_loop.json"}
+    last = out["steering"][-1]
+    dash["ratio_on_lane"] = float(np.mean([x[last]["mean"] for x in out["towns"].values()]))
+    dash["details"]["ratio_on_lane"] = {"towns": {t: x[last]["mean"] for t, x in out["towns"].items()},
+                                        "seeds": out["seeds"], "steering": last, "from": "dashcam_closed_loop.json"}
     (res / "dashcam.json").write_text(json.dumps(dash, indent=2, default=float) + "\n")
     from dashcam_results import write_md      # this script's folder is on sys.path
     write_md(dash)
-    rows = "\n".join(f"| {t} | {x['mean']:.3f} [{x['ci95'][0]:.2f}, {x['ci95'][1]:.2f}] | "
+    rows = "\n".join(f"| {t} | {m} | {x['mean']:.3f} [{x['ci95'][0]:.2f}, {x['ci95'][1]:.2f}] | "
                      + " ".join(f"{v:.2f}" for v in x["starts"]) + " | " + " ".join(f"{v:.3f}" for v in x["seeds"])
-                     + " |" for t, x in out["towns"].items())
+                     + " |" for t, by in out["towns"].items() for m, x in by.items())
     (res / "dashcam_closed_loop.md").write_text(f"""# Dash-cam closed loop (issue 16)
 
-Made by `OMP_NUM_THREADS=1 python scripts/dashcam_closed_loop.py --work {work} --seeds {a.seeds} --towns {a.towns}`
-{"".join(f" --set {s}" for s in a.sets)}, which ran:
+Made by `OMP_NUM_THREADS=1 python scripts/dashcam_closed_loop.py --work {work} --seeds {a.seeds} --towns {a.towns}
+--steering {a.steering}{"".join(f" --set {s}" for s in a.sets)}`, which ran:
 
     {cmds['generate']}
     {cmds['train']}        # one per seed
-    {cmds['eval']}         # per model and town
+    {cmds['eval']}         # per model, town and steering
 
 The dataset is the one of `dashcam.md` (600 frames of 30-fps dash-cam video of town01, no
 intrinsics.json, self-calibrated lens, automatic hood mask, COLMAP poses, self-supervised
@@ -113,9 +122,15 @@ depth), synthesised again with the settings above. The policy drives from dash-c
 lens the dataset estimated; depth from the dataset's self-supervised network; the hood and
 the blank border give no cloud point (the Steerer's static mask), as in the training clouds. Ratio on lane
 over every unseen start, mean over seeds and starts with the two-level bootstrap 95 % interval.
+Steering: `dataset` turns the predicted Δx into δ = atan(α·Δx) with the dataset's α = 2W/L²
+(`labels.wheelbase_m=2.5`, the camera taken for the rear axle); `vehicle` into atan(W·κ),
+κ = 2Δx/(L² + 2aL), for the simulated car whose camera sits a = 1.25 m ahead of its rear
+axle: the same models, 1.5x less steering per metre of Δx. With the camera taken for the
+axle a car steered by its own true labels cuts a 10 m bend by 0.5 m, with a counted by 0.07 m
+(tests/test_labels.py).
 
-| town | ratio on lane | per start (mean over seeds) | per seed |
-|---|---|---|---|
+| town | steering | ratio on lane | per start (mean over seeds) | per seed |
+|---|---|---|---|---|
 {rows}
 
 Training (from each checkpoint): {"; ".join(f"{k}: {v['epochs_run']} epochs run, best epoch {v['best_epoch']}, "

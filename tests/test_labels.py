@@ -3,8 +3,9 @@ import pytest
 
 from cloudaug.sim.analytic import circle_drive, straight_drive
 from cloudaug.augment import lateral_motions
-from cloudaug.labels import (delta_x_for_offsets, lookahead_targets, path_arclength, pure_pursuit_alpha,
-                             steering_from_dx)
+from cloudaug.labels import (delta_x, delta_x_for_offsets, lookahead_targets, path_arclength,
+                             pure_pursuit_alpha, pursuit_curvature_gain, steering_from_dx)
+from cloudaug.sim.vehicle import Vehicle, VehicleParams, VehicleState, camera_pose
 
 OFFSETS = np.linspace(-2, 2, 10)
 
@@ -54,3 +55,35 @@ def test_arclength_and_steering():
     assert steering_from_dx(dx, a) == pytest.approx(np.arctan(2 * 2.7 * (dx / 5.0) / 5.0))
     assert steering_from_dx(100.0, a, max_steer=0.5) == pytest.approx(0.5)
     assert np.sign(steering_from_dx(-1.0, 0.3)) == -1
+
+
+def _bend_offset(radius: float, alpha: float, p: VehicleParams, lookahead: float) -> float:
+    """Mean distance (m, + = outside) of the rear axle from a circle of `radius` over the
+    second half of a drive that steers atan(alpha * dx) with the labels' Δx: the target
+    `lookahead` of path ahead, on the reference camera path, of the nearest reference frame."""
+    th = np.linspace(0.0, 1.5 * np.pi, 4000)                     # counter-clockwise: a left bend
+    ref = np.stack([camera_pose(VehicleState(radius * np.cos(t), radius * np.sin(t), t + np.pi / 2), p)
+                    for t in th])
+    tg = lookahead_targets(ref, lookahead)
+    veh = Vehicle(VehicleState(radius, 0.0, np.pi / 2), p)
+    offs = []
+    for _ in range(int(0.8 * np.pi * radius / (p.speed * p.dt))):
+        T = veh.camera_pose()
+        j = int(np.argmin(np.linalg.norm(ref[:, :3, 3] - T[:3, 3], axis=1)))
+        veh.step(float(steering_from_dx(delta_x(T, tg.position_w[j]), alpha, p.max_steer)))
+        offs.append(np.hypot(veh.state.x, veh.state.y) - radius)
+    return float(np.mean(offs[len(offs) // 2:]))
+
+
+@pytest.mark.parametrize("radius", [10.0, 25.0])
+def test_label_steering_keeps_the_bend_with_the_camera_ahead_of_the_axle(radius):
+    """A kinematic car steered by its labels' Δx (δ = atan(α·Δx)) stays on a bend when α
+    counts the camera's distance ahead of the rear axle; α = 2W/L² (the camera taken for
+    the axle) oversteers and cuts the bend by ~L·a/R (0.45 m at R = 10 m: a quarter lane)."""
+    p, L = VehicleParams(speed=8.0, dt=1 / 30), 5.0                # a dash-cam car: camera 1.25 m ahead
+    assert pursuit_curvature_gain(L, 0.0) == pytest.approx(2 / L ** 2)
+    assert pure_pursuit_alpha(p.wheelbase, L, p.cam_forward) == pytest.approx(2 * p.wheelbase / (L ** 2 + 2.5 * L))
+    kept = _bend_offset(radius, pure_pursuit_alpha(p.wheelbase, L, p.cam_forward), p, L)
+    cut = _bend_offset(radius, pure_pursuit_alpha(p.wheelbase, L), p, L)
+    assert abs(kept) < 0.15 * 10 / radius
+    assert cut < -0.5 * L * p.cam_forward / radius

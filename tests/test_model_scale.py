@@ -84,6 +84,17 @@ def test_steerer_returns_dx_curvature_and_wheelbase_steering(small):
         assert dx_pol.last["steer"] == pytest.approx(math.atan(ck["alpha"] * dx))
         dxs.append(dx)
     assert dxs[0] > dxs[2]                                          # offset left -> target right, and back
+    # the camera 0.1 m ahead of the robot's rear axle: a gentler arc, 2dx / (L^2 + 2aL)
+    ahead = Steerer.from_checkpoint(ck, depth="gt", output="curvature", camera_ahead_m=0.1)
+    assert ahead(rgb, depth) == pytest.approx(2 * ahead.last["dx"] / (0.25 + 2 * 0.1 * 0.5), rel=1e-6)
+    kappa_pol.for_vehicle(0.26, 0.1, max_steer_rad=0.3)
+    kappa_pol.output = "steer"
+    steer = kappa_pol(rgb, depth)
+    assert steer == pytest.approx(float(np.clip(math.atan(0.26 * 2 * kappa_pol.last["dx"] / 0.35), -0.3, 0.3)))
+    ck["camera_ahead_m"] = 0.1                                      # what train stores from labels.camera_ahead_m
+    assert Steerer.from_checkpoint(ck, depth="gt").camera_ahead_m == 0.1
+    with pytest.raises(CloudaugError, match="camera's distance ahead"):
+        kappa_pol.for_vehicle(0.26, -0.1)
     with pytest.raises(CloudaugError, match="output must be one of"):
         Steerer.from_checkpoint(ck, depth="gt", output="angle")
     del ck["lookahead_m"]

@@ -62,7 +62,7 @@ def test_cli_takes_seed_towns_and_rejects_bad_ones(tmp_path):
     assert js["town"] == "seed:12" and js["ratio_on_lane"] == 1.0
 
 
-def test_cli_evaluates_a_model_with_selfsup_depth_in_a_seed_town(tmp_path):
+def test_cli_evaluates_a_model_with_selfsup_depth_in_a_seed_town(tmp_path, monkeypatch):
     """`sim eval MODEL.pt --town seed:N --depth selfsup --depth-model DEPTH.pt --json` with a
     tiny (untrained) PointNet and depth network: the plumbing, not the score."""
     torch = pytest.importorskip("torch")
@@ -99,6 +99,17 @@ def test_cli_evaluates_a_model_with_selfsup_depth_in_a_seed_town(tmp_path):
     assert r.exit_code == 0, r.output
     js = json.loads(r.output)
     assert js["town"] == "seed:5" and len(js["episodes"]) == 1 and 0.0 <= js["ratio_on_lane"] <= 1.0
+    # --steering vehicle: the model steers for the simulated car (wheelbase, camera 1.25 m ahead of its axle)
+    import cloudaug.sim
+    seen: dict = {}
+    monkeypatch.setattr(cloudaug.sim, "evaluate", lambda pol, **kw: seen.update(pol=pol) or {"episodes": []})
+    r = CliRunner().invoke(main, ["sim", "eval", str(model), "--depth", "selfsup", "--depth-model", str(depth),
+                                  "--steering", "vehicle", "--json"])
+    assert r.exit_code == 0, r.output
+    p = VehicleParams()
+    assert (seen["pol"].wheelbase_m, seen["pol"].camera_ahead_m) == (p.wheelbase, p.cam_forward)
+    r = CliRunner().invoke(main, ["sim", "eval", "expert", "--steering", "vehicle"])
+    assert r.exit_code != 0 and "needs a PointNet model" in r.output
 
 
 def test_experiment_accepts_seed_towns_and_rejects_bad_names(tmp_path):

@@ -162,8 +162,12 @@ def _dashcam_eval(town, pol, spec: str, camera: str, config_file, lens_file, hoo
                    "quality report].")
 @click.option("--hood-mask", type=click.Path(dir_okay=False), default=None,
               help="PNG mask (non-zero = hood) of the dash-cam frames the model ignores [default: the camera's hood].")
+@click.option("--steering", type=click.Choice(["dataset", "vehicle"]), default="dataset", show_default=True,
+              help="How a PointNet model turns its Δx into a steering angle: the dataset's atan(α·Δx), or "
+                   "atan(W·κ) for the simulated car (its wheelbase W, camera position and limit; "
+                   "κ = 2Δx/(L² + 2aL), docs/model.md).")
 def eval_cmd(policy, town, episodes, frames, noise, seed, depth, depth_model, as_json, plot, traffic, camera,
-             dashcam_config, lens, hood_mask):
+             dashcam_config, lens, hood_mask, steering):
     """Run POLICY (expert | expert:ROUTE | straight | MODEL.pt) closed loop; report the ratio on lane
     (on lane: inside any lane of the town in its legal direction, or a junction area)."""
     from cloudaug.sim import evaluate, plot_eval
@@ -178,6 +182,13 @@ def eval_cmd(policy, town, episodes, frames, noise, seed, depth, depth_model, as
     elif dashcam_config or lens or hood_mask:
         raise CloudaugError("--dashcam-config, --lens and --hood-mask need --camera dashcam")
     frames = 135 if frames is None else frames
+    if steering == "vehicle":
+        from cloudaug.sim.vehicle import VehicleParams
+        p = kw.get("params") or VehicleParams()
+        steerer = getattr(pol, "inner", pol)             # a DashcamPolicy wraps the model
+        if not hasattr(steerer, "for_vehicle"):
+            raise CloudaugError(f"--steering vehicle needs a PointNet model (a Δx output), not {policy}")
+        steerer.for_vehicle(p.wheelbase, p.cam_forward, p.max_steer)
     res = evaluate(pol, town=t, episodes=episodes, frames=frames, noise=noise, seed=seed, traffic=traffic, **kw)
     res["policy"] = policy
     if plot:

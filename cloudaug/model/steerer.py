@@ -4,15 +4,17 @@
 clouds config stored in the checkpoint: ``cloudaug.clouds.frame_cloud`` (Canny edges,
 max-depth cut) then ``cloudaug.clouds.resample`` to the model's point count. The
 PointNet's Δx (metres, in the units and range of the training labels, whatever the
-vehicle's size) is the primary output; from it follow the curvature of the pure-pursuit
-arc through the look-ahead target, κ = 2·Δx / L², and a steering angle, either the
-dataset's δ = atan(α·Δx) or, for a given wheelbase W, δ = atan(W·κ), clipped to the limit.
+vehicle's size) is the primary output; from it follow the curvature that keeps the car on
+the reference, κ = 2·Δx / (L² + 2aL) (look-ahead L, camera a ahead of the rear axle;
+pure pursuit for a = 0), and a steering angle, either the dataset's δ = atan(α·Δx) or,
+for a given wheelbase W, δ = atan(W·κ), clipped to the limit.
 
     steer = load_policy("model.pt", depth="gt")          # simulator depth
     steer = load_policy("model.pt", depth_model="depth.pt")  # self-supervised depth
     delta = steer(rgb, depth, T_wc)                       # radians, + = right
     Steerer.from_checkpoint("model.pt", depth="gt", output="dx")           # -> Δx (m)
     Steerer.from_checkpoint("robot.pt", depth="gt", wheelbase_m=0.26)     # a 1:10 car's angle
+    Steerer.from_checkpoint("model.pt", wheelbase_m=2.7, camera_ahead_m=1.6)  # this car's geometry
 """
 from __future__ import annotations
 
@@ -28,6 +30,7 @@ import torch
 from cloudaug import CloudaugError
 from cloudaug.config import CloudsConfig
 from cloudaug.geometry import Camera
+from cloudaug.labels import pursuit_curvature_gain
 from cloudaug.model.checkpoint import POINTNET_KIND, load_checkpoint
 from cloudaug.model.pointnet import PointNet, PointNetConfig
 from cloudaug.model.policy import as_uint8_rgb, register_policy
@@ -50,9 +53,10 @@ class Steerer:
     when there is one and predicts otherwise. ``camera`` describes the frames the Steerer
     receives; frames are resized to the dataset's frame size (``frame_size``) before the
     cloud is built, so edges are found at the resolution the training clouds had.
-    ``lookahead_m`` (the labels' look-ahead distance L) gives κ = 2Δx/L²; with
-    ``wheelbase_m`` the steering angle is atan(W·κ) (pure pursuit for that vehicle) instead
-    of the dataset's atan(α·Δx). After each call ``self.last`` holds dx, curvature (None
+    ``lookahead_m`` (the labels' look-ahead distance L) and ``camera_ahead_m`` (a, the
+    camera's distance ahead of the rear axle) give κ = 2Δx/(L² + 2aL); with ``wheelbase_m``
+    the steering angle is atan(W·κ) (that vehicle follows the reference) instead of the
+    dataset's atan(α·Δx). After each call ``self.last`` holds dx, curvature (None
     without L), steer, n_valid.
     """
 
@@ -60,7 +64,7 @@ class Steerer:
                  max_steer_rad: float, num_points: int, depth_model: Any = None, depth_mode: str = "auto",
                  frame_size: tuple[int, int] | None = None, depth_scale: float = 1.0, seed: int = 0,
                  bf16: bool = False, threads: int | None = 1, lookahead_m: float | None = None,
-                 wheelbase_m: float | None = None, output: str = "steer"):
+                 wheelbase_m: float | None = None, output: str = "steer", camera_ahead_m: float = 0.0):
         if depth_mode not in STEERER_DEPTH_MODES:
             raise CloudaugError(f"depth mode must be one of {', '.join(STEERER_DEPTH_MODES)}, got {depth_mode!r}")
         if output not in STEERER_OUTPUTS:
@@ -78,6 +82,10 @@ class Steerer:
         self.max_steer_rad = float(max_steer_rad)
         self.lookahead_m = float(lookahead_m) if lookahead_m else None
         self.wheelbase_m = float(wheelbase_m) if wheelbase_m is not None else None
+        if not camera_ahead_m >= 0:
+            raise CloudaugError(f"camera_ahead_m must be >= 0 (the camera's distance ahead of the rear axle), "
+                                f"got {camera_ahead_m}")
+        self.camera_ahead_m = float(camera_ahead_m)
         self.output = output
         self.num_points = int(num_points)
         self.depth_model = depth_model
@@ -109,8 +117,9 @@ class Steerer:
     def from_checkpoint(cls, path: str | Path | dict, depth_model: Any = None, depth: str = "auto",
                         camera: Camera | None = None, seed: int = 0, bf16: bool = False,
                         wheelbase_m: float | None = None, max_steer_rad: float | None = None,
-                        output: str = "steer") -> "Steerer":
-        """``max_steer_rad`` overrides the dataset's steering limit (another vehicle's)."""
+                        output: str = "steer", camera_ahead_m: float | None = None) -> "Steerer":
+        """``max_steer_rad`` overrides the dataset's steering limit (another vehicle's),
+        ``camera_ahead_m`` the dataset's ``labels.camera_ahead_m``."""
         ckpt = path if isinstance(path, dict) else load_checkpoint(path, POINTNET_KIND)
         model = PointNet(PointNetConfig.from_dict(ckpt["model_config"]))
         model.load_state_dict(ckpt["state_dict"])
@@ -127,10 +136,26 @@ class Steerer:
         # older checkpoints have no lookahead_m: take it from the dataset's labels config
         lookahead = ckpt.get("lookahead_m") or ((ckpt.get("dataset_config") or {}).get("labels") or {}).get("lookahead_m")
         limit = ckpt["max_steer_rad"] if max_steer_rad is None else max_steer_rad
+        if camera_ahead_m is None:
+            labels = (ckpt.get("dataset_config") or {}).get("labels") or {}
+            camera_ahead_m = float(ckpt.get("camera_ahead_m", labels.get("camera_ahead_m", 0.0)))
         return cls(model, _clouds_config(ckpt["clouds"]), cam, ckpt["alpha"], limit,
                    ckpt["num_points"], depth_model=depth_model, depth_mode=depth, frame_size=frame_size,
                    depth_scale=float(ckpt.get("depth_scale", 1.0)), seed=seed, bf16=bf16,
-                   lookahead_m=lookahead, wheelbase_m=wheelbase_m, output=output)
+                   lookahead_m=lookahead, wheelbase_m=wheelbase_m, output=output, camera_ahead_m=camera_ahead_m)
+
+    def for_vehicle(self, wheelbase_m: float, camera_ahead_m: float, max_steer_rad: float | None = None) -> "Steerer":
+        """Steer as atan(W·κ) for a vehicle of this wheelbase, camera position and steering
+        limit (the dataset's α and limit are another car's, or a hand-set gain)."""
+        if not self.lookahead_m:
+            raise CloudaugError("steering for a vehicle needs the look-ahead distance; this checkpoint stores none")
+        if not (wheelbase_m > 0 and camera_ahead_m >= 0):
+            raise CloudaugError(f"vehicle geometry: wheelbase must be > 0 and the camera's distance ahead of the "
+                                f"rear axle >= 0, got {wheelbase_m} and {camera_ahead_m}")
+        self.wheelbase_m, self.camera_ahead_m = float(wheelbase_m), float(camera_ahead_m)
+        if max_steer_rad is not None:
+            self.max_steer_rad = float(max_steer_rad)
+        return self
 
     # ------------------------------------------------------------------ steps
     def depth_for(self, rgb: np.ndarray, depth: np.ndarray | None) -> np.ndarray:
@@ -190,8 +215,10 @@ class Steerer:
         return float(dx.float())
 
     def curvature(self, dx: float) -> float | None:
-        """κ (1/m, + = right) of the pure-pursuit arc through the target Δx at look-ahead L."""
-        return 2.0 * dx / self.lookahead_m ** 2 if self.lookahead_m else None
+        """κ (1/m, + = right) that keeps the car on the reference (labels.pursuit_curvature_gain)."""
+        if not self.lookahead_m:
+            return None
+        return pursuit_curvature_gain(self.lookahead_m, self.camera_ahead_m) * dx
 
     def steering(self, dx: float) -> float:
         """δ (rad): atan(W·κ) for the given wheelbase, else the dataset's atan(α·Δx); clipped."""

@@ -396,6 +396,7 @@ def train_pointnet(
             "depth_scale": float(meta.get("depth_scale", 1.0)),
             "alpha": float(alpha),
             "lookahead_m": float(labels_cfg.lookahead_m),
+            "camera_ahead_m": float(labels_cfg.camera_ahead_m),
             "max_steer_rad": float(labels_cfg.max_steer_rad),
             "metrics": metrics,
         }
