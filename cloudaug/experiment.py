@@ -77,6 +77,9 @@ class ExperimentProfile:
     # a collision with one ends the episode
     record_traffic: int = 0
     eval_traffic: int = 0
+    # how a PointNet's Δx becomes steering in the closed loop (sim eval --steering): "dataset"
+    # atan(α·Δx), "vehicle" atan(W·κ) for the simulated car (camera 1.25 m ahead of its axle)
+    eval_steering: str = "dataset"
 
 
 PROFILES = {
@@ -231,7 +234,8 @@ class Experiment:
         from cloudaug.sim import evaluate
         p = self.profile
         town_file = town.replace(":", "_").replace("=", "")          # seed:3:clutter=2 -> seed_3_clutter2
-        key = _key(p.episodes, p.eval_frames, p.seed, *([f"traffic={p.eval_traffic}"] if p.eval_traffic else []))
+        key = _key(p.episodes, p.eval_frames, p.seed, *([f"traffic={p.eval_traffic}"] if p.eval_traffic else []),
+                   *([f"steering={p.eval_steering}"] if p.eval_steering != "dataset" else []))
         out = self.cache / "evals" / f"{model.stem}-{depth_mode}-{town_file}-{noise}-{key}.json"
         if out.exists():
             res = json.loads(out.read_text())
@@ -241,6 +245,10 @@ class Experiment:
                  + (f", {p.eval_traffic} vehicles)" if p.eval_traffic else ")"))
         policy = load_policy(model, depth="gt" if depth_mode == "gt_depth" else "selfsup",
                              depth_model=depth_model, seed=p.seed)
+        if p.eval_steering == "vehicle" and hasattr(policy, "for_vehicle"):     # the RGB baselines steer directly
+            from cloudaug.sim.vehicle import VehicleParams
+            v = VehicleParams()
+            policy.for_vehicle(v.wheelbase, v.cam_forward, v.max_steer)
         t0 = time.perf_counter()
         res = evaluate(policy, town=town, episodes=p.episodes, frames=p.eval_frames, noise=noise, seed=p.seed,
                        traffic=p.eval_traffic)
@@ -270,6 +278,8 @@ def _check_towns(prof: ExperimentProfile) -> ExperimentProfile:
         except CloudaugError as e:
             raise CloudaugError(f"experiment setting {setting}: {e}") from None
 
+    if prof.eval_steering not in ("dataset", "vehicle"):
+        raise CloudaugError(f"experiment setting eval_steering: expected dataset or vehicle, got {prof.eval_steering!r}")
     for setting in ("eval_towns", "perturbation_towns"):
         if isinstance(getattr(prof, setting), str) or not getattr(prof, setting):
             raise CloudaugError(f"experiment setting {setting}: expected a non-empty list of town names")

@@ -194,6 +194,9 @@ def write_report(result: dict, ex, results_dir: Path, models: dict, depth_model)
     wall = f"{result['wall_time_s'] / 60:.1f} min{_compute_text(result)}"
     traffic_text = (f", {s['eval_traffic']} moving vehicles in every episode (touching one is a collision)"
                     if s.get("eval_traffic") else "")
+    if s.get("eval_steering") == "vehicle":
+        traffic_text += (", the PointNets steering atan(W·κ) for the simulated car (κ = 2Δx/(L² + 2aL), its camera "
+                         "a = 1.25 m ahead of the rear axle)")
     text = f"""# The paper's experiment in the built-in simulator
 
 Made by `{result['command']}` (profile `{result['profile']}`: {s.get('note', '')};

@@ -243,3 +243,13 @@ def test_traffic_reaches_the_recording_and_every_episode_and_keys_only_when_set(
     again.evaluate(model, "selfsup", "town01")
     assert list(again.eval_s.values()) == list(quiet.eval_s.values()) and len(again.eval_s) == 1
     assert (tmp_path / "evals" / f"m-selfsup-town01-0.0-{_key(None, 135, 0)}.json").is_file()
+    # eval_steering=vehicle: a PointNet steers for the simulated car, cached apart
+    geometry = []
+
+    class Steers:
+        def for_vehicle(self, *a):
+            geometry.append(a)
+    monkeypatch.setattr(cloudaug.model, "load_policy", lambda *a, **k: Steers())
+    Experiment(dataclasses.replace(PROFILES["fast"], eval_steering="vehicle"), {}, tmp_path,
+               progress=False).evaluate(model, "selfsup", "town01")
+    assert geometry == [(2.5, 1.25, 0.6)] and len(list((tmp_path / "evals").iterdir())) == 3

@@ -130,6 +130,8 @@ def test_experiment_accepts_seed_towns_and_rejects_bad_names(tmp_path):
     assert prof.record_routes == ("tour", "tour_cw")
     named = _check_towns(dataclasses.replace(PROFILES["fast"], eval_towns=("clutter01", "seed:3:clutter=0")))
     assert named.eval_towns == ("town01:clutter=2", "seed:3:clutter=0")
+    with pytest.raises(CloudaugError, match="eval_steering: expected dataset or vehicle"):
+        _check_towns(dataclasses.replace(PROFILES["fast"], eval_steering="sideways"))
 
 
 # ---- generated geometry -----------------------------------------------------------------
