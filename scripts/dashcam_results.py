@@ -23,6 +23,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import re
 import shutil
 import subprocess
 import sys
@@ -44,6 +45,20 @@ def run(cmd: list[str]) -> float:
     t = time.perf_counter()
     subprocess.run(cmd, check=True)
     return time.perf_counter() - t
+
+
+def run_or_error(cmd: list[str]) -> tuple[float, str | None]:
+    """(seconds, None) or, when the command fails, (seconds, its last error line): an
+    ablation row whose generate stops (say, on poses its checks flag) reports why."""
+    print("+", " ".join(cmd), flush=True)
+    t = time.perf_counter()
+    res = subprocess.run(cmd, stderr=subprocess.PIPE, text=True)
+    sys.stderr.write(res.stderr)
+    if res.returncode == 0:
+        return time.perf_counter() - t, None
+    glog = re.compile(r"^[IWEF]\d{8} |^\s+@|^\*\*\*")             # COLMAP's log and stack lines
+    lines = [x for x in res.stderr.splitlines() if x.strip() and not glog.match(x)]
+    return time.perf_counter() - t, (lines[-1] if lines else f"exit status {res.returncode}")
 
 
 def dataset_lens(ds: Path, selfcal: dict) -> Lens:
@@ -181,10 +196,17 @@ def main() -> None:
                                 ignore=shutil.ignore_patterns("parts", "clouds-*", "*.lock"))
             var_cmd = generate_cmd(var_ds, var_sets, "--work", str(var_work))
             # reporting again: the generate time of the run that made the row
-            t = run(var_cmd) if not var_ds.exists() else old.get("ablation", {}).get(name, {}).get("generate_s")
-            f, vq = figures(var_ds, rec)
+            was = old.get("ablation", {}).get(name, {})
+            t, err = (was.get("generate_s"), was.get("stopped")) if var_ds.exists() or was.get("stopped") else \
+                run_or_error(var_cmd)
+            if err:                          # generate stopped: the row says why, no figures
+                f, vq = {k: None for k in KEYS}, {"poses": {}}
+            else:
+                f, vq = figures(var_ds, rec)
             report.setdefault("ablation", {})[name] = {**f, "sets": off, "generate_s": round(t, 1) if t else None,
-                                        "mapper": vq["poses"].get("mapper"), "warnings": vq["poses"].get("warnings")}
+                                                       "mapper": vq["poses"].get("mapper"),
+                                                       "warnings": vq["poses"].get("warnings"),
+                                                       **({"stopped": err} if err else {})}
             print(name, json.dumps(f), flush=True)
             save(report)                     # row by row: a stopped run keeps what it measured
     print(json.dumps(res, indent=2))
@@ -225,10 +247,12 @@ def write_md(report: dict) -> None:
                 f"{', '.join(map(str, rol['seeds']))}, from `dashcam_closed_loop.md`; it was measured for "
                 "the full handling only." if rol else "ratio_on_lane was not measured.")
     abl_rows = report.get("ablation", {})
-    runs_note = "".join(f"{name}: {r['mapper']} mapper, generate {r['generate_s']} s. " for name, r in abl_rows.items()
-                        if r.get("generate_s")) + ("Not run: " + "; ".join(k for k in ABLATION if k not in abl_rows)
-                                                   + " (`--steps`). " if abl_rows and len(abl_rows) < len(ABLATION)
-                                                   else "")
+    stopped = "".join(f"{name}: generate stopped after {r['generate_s']} s, with \"{r['stopped']}\" (no dataset). "
+                      for name, r in abl_rows.items() if r.get("stopped"))
+    not_run = [k for k in ABLATION if k not in abl_rows]
+    runs_note = ("".join(f"{name}: {r['mapper']} mapper, generate {r['generate_s']} s. " for name, r in abl_rows.items()
+                         if r.get("generate_s") and not r.get("stopped")) + stopped
+                 + ("Not run: " + "; ".join(not_run) + " (`--steps`). " if abl_rows and not_run else ""))
     (ROOT / "docs" / "results" / "dashcam.md").write_text(f"""# Dash-cam recording (issue 16)
 
 Made by `OMP_NUM_THREADS=1 MKL_NUM_THREADS=1 nice -n 10 python scripts/dashcam_results.py --work {d['work']}
