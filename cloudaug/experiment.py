@@ -245,10 +245,9 @@ class Experiment:
                  + (f", {p.eval_traffic} vehicles)" if p.eval_traffic else ")"))
         policy = load_policy(model, depth="gt" if depth_mode == "gt_depth" else "selfsup",
                              depth_model=depth_model, seed=p.seed)
-        if p.eval_steering == "vehicle" and hasattr(policy, "for_vehicle"):     # the RGB baselines steer directly
-            from cloudaug.sim.vehicle import VehicleParams
-            v = VehicleParams()
-            policy.for_vehicle(v.wheelbase, v.cam_forward, v.max_steer)
+        if p.eval_steering == "vehicle":                  # the RGB baselines steer directly, unchanged
+            from cloudaug.sim.vehicle import VehicleParams, steer_for_vehicle
+            steer_for_vehicle(policy, VehicleParams())
         t0 = time.perf_counter()
         res = evaluate(policy, town=town, episodes=p.episodes, frames=p.eval_frames, noise=noise, seed=p.seed,
                        traffic=p.eval_traffic)

@@ -183,12 +183,9 @@ def eval_cmd(policy, town, episodes, frames, noise, seed, depth, depth_model, as
         raise CloudaugError("--dashcam-config, --lens and --hood-mask need --camera dashcam")
     frames = 135 if frames is None else frames
     if steering == "vehicle":
-        from cloudaug.sim.vehicle import VehicleParams
-        p = kw.get("params") or VehicleParams()
-        steerer = getattr(pol, "inner", pol)             # a DashcamPolicy wraps the model
-        if not hasattr(steerer, "for_vehicle"):
+        from cloudaug.sim.vehicle import VehicleParams, steer_for_vehicle
+        if not steer_for_vehicle(pol, kw.get("params") or VehicleParams()):
             raise CloudaugError(f"--steering vehicle needs a PointNet model (a Δx output), not {policy}")
-        steerer.for_vehicle(p.wheelbase, p.cam_forward, p.max_steer)
     res = evaluate(pol, town=t, episodes=episodes, frames=frames, noise=noise, seed=seed, traffic=traffic, **kw)
     res["policy"] = policy
     if plot:

@@ -98,6 +98,17 @@ def camera_pose(state: VehicleState, p: VehicleParams) -> np.ndarray:
     return T
 
 
+def steer_for_vehicle(policy, p: VehicleParams) -> bool:
+    """Make a model policy with a Δx output (a Steerer, or one a DashcamPolicy wraps) steer
+    atan(W·κ) for this vehicle's wheelbase, camera position and limit; False if it has
+    none (an RGB policy steers directly)."""
+    inner = getattr(policy, "inner", policy)
+    if not hasattr(inner, "for_vehicle"):
+        return False
+    inner.for_vehicle(p.wheelbase, p.cam_forward, p.max_steer)
+    return True
+
+
 def vehicle_state_from_camera(T_wc: np.ndarray, p: VehicleParams) -> VehicleState:
     """Inverse of camera_pose for a level camera mount."""
     f = T_wc[:3, 2]
