@@ -1,0 +1,72 @@
+#!/usr/bin/env python
+"""Open-loop probe of a dash-cam model along a whole route: is its Δx biased to one side
+in bends? (issue 16: which way the closed-loop failures lean)
+
+    python scripts/dashcam_bias_probe.py MODEL.pt --work /tmp/dashcam [--route loop_cw] [--every 3]
+
+The expert (pure pursuit on the lane centre) drives ROUTE of town01 with the dash-cam's
+dynamics; every EVERY-th frame the model, run as `sim eval --camera dashcam --depth selfsup`
+runs it, predicts Δx from the dash-cam frame. The truth is the labels' Δx with the lane
+centre as the reference: the point of the lane centre's camera path `lookahead_m` of path
+ahead, in the camera's frame. Prints JSON: per kind of stretch (true Δx below -0.3 m: a
+left bend, above 0.3 m: a right bend, else straight) the frames, the mean true and
+predicted Δx, the mean error (predicted - true; < 0: leans left) and the slope of
+predicted on true Δx (1: right scale; below 1 a car steered by the right gain under-steers).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import numpy as np
+
+from cloudaug.commands.sim import _dashcam_eval, _load_policy, _town_choice
+from cloudaug.labels import delta_x
+from cloudaug.sim.vehicle import PurePursuit, Vehicle
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("model", type=Path)
+    ap.add_argument("--work", type=Path, required=True, help="scripts/dashcam_results.py's work folder")
+    ap.add_argument("--route", default="loop_cw")
+    ap.add_argument("--every", type=int, default=3, help="predict on every N-th frame")
+    a = ap.parse_args()
+    town = _town_choice("town01")
+    depth_model = a.work / "dashcam.zarr.work" / "depth" / "depth_model.pt"
+    pol, kw = _dashcam_eval(town, _load_policy(str(a.model), "selfsup", str(depth_model)), str(a.model),
+                            "dashcam", a.work / "dashcam.yaml", None, None, 0)
+    pol.inner.output = "dx"
+    p, view, L = kw["params"], kw["view"], float(pol.inner.lookahead_m)
+    route = town.route(a.route)
+    veh, expert = Vehicle.on_route(route, 0.0, p), PurePursuit(route, p)
+    frames = int(route.length / (p.speed * p.dt))
+    view.reset(0, frames)
+    pol.inner.reset()
+    true, pred, hint = [], [], None
+    for i in range(frames):
+        if i % a.every == 0:
+            T = veh.camera_pose()
+            rgb, depth = view.render(T)
+            seg, s, _ = route.project(np.array([[veh.state.x, veh.state.y]]), hint)
+            hint = int(seg[0])
+            ahead = float(s[0]) + L                   # the lane centre's camera point L ahead
+            xy = route.point_at(ahead) + p.cam_forward * np.array([np.cos(h := route.heading_at(ahead)), np.sin(h)])
+            true.append(delta_x(T, np.array([xy[0], xy[1], p.cam_height])))
+            pred.append(float(pol(rgb, None, T)))
+        veh.step(expert(veh.state))
+    t, q = np.array(true), np.array(pred)
+    out: dict = {"model": str(a.model), "route": a.route, "frames": len(t), "lookahead_m": L}
+    for name, m in (("left bend", t < -0.3), ("straight", np.abs(t) <= 0.3), ("right bend", t > 0.3)):
+        if m.sum() < 3:
+            continue
+        slope = float(np.polyfit(t[m], q[m], 1)[0]) if np.ptp(t[m]) > 0.2 else None
+        out[name] = {"frames": int(m.sum()), "true_dx": float(t[m].mean()), "pred_dx": float(q[m].mean()),
+                     "mean_error": float((q[m] - t[m]).mean()), "mae": float(np.abs(q[m] - t[m]).mean()),
+                     "slope": slope}
+    print(json.dumps(out, indent=2))
+
+
+if __name__ == "__main__":
+    main()
