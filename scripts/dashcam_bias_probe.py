@@ -12,6 +12,9 @@ ahead, in the camera's frame. Prints JSON: per kind of stretch (true Δx below -
 left bend, above 0.3 m: a right bend, else straight) the frames, the mean true and
 predicted Δx, the mean error (predicted - true; < 0: leans left) and the slope of
 predicted on true Δx (1: right scale; below 1 a car steered by the right gain under-steers).
+`training_drive`: the same stretches over the model's own dataset, from its labels (per base
+frame the median of dx + offset over the samples with no yaw: the reference's own Δx).
+`--dataset-only` prints that alone.
 """
 from __future__ import annotations
 
@@ -26,13 +29,35 @@ from cloudaug.labels import delta_x
 from cloudaug.sim.vehicle import PurePursuit, Vehicle
 
 
+STRETCHES = (("left bend", lambda t: t < -0.3), ("straight", lambda t: np.abs(t) <= 0.3),
+             ("right bend", lambda t: t > 0.3))
+
+
+def training_drive(model: Path) -> dict:
+    """Share of the dataset's base frames per stretch and their mean reference Δx."""
+    from cloudaug.data import open_dataset
+    from cloudaug.model.checkpoint import load_checkpoint
+    with open_dataset(load_checkpoint(model)["dataset"]["path"]) as r:
+        fr, yaw, dx, off = (np.asarray(r[f"samples/{k}"]) for k in ("frame", "yaw", "dx", "offset"))
+    m = yaw == 0
+    frames = np.unique(fr[m])
+    ref = np.array([np.median(dx[m & (fr == f)] + off[m & (fr == f)]) for f in frames])
+    return {name: {"frames": int(sel(ref).sum()), "share": float(sel(ref).mean()),
+                   "reference_dx": float(ref[sel(ref)].mean()) if sel(ref).any() else None}
+            for name, sel in STRETCHES}
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("model", type=Path)
     ap.add_argument("--work", type=Path, required=True, help="scripts/dashcam_results.py's work folder")
     ap.add_argument("--route", default="loop_cw")
     ap.add_argument("--every", type=int, default=3, help="predict on every N-th frame")
+    ap.add_argument("--dataset-only", action="store_true", help="only the training drive's stretches")
     a = ap.parse_args()
+    if a.dataset_only:
+        print(json.dumps({"model": str(a.model), "training_drive": training_drive(a.model)}, indent=2))
+        return
     town = _town_choice("town01")
     depth_model = a.work / "dashcam.zarr.work" / "depth" / "depth_model.pt"
     pol, kw = _dashcam_eval(town, _load_policy(str(a.model), "selfsup", str(depth_model)), str(a.model),
@@ -57,8 +82,10 @@ def main() -> None:
             pred.append(float(pol(rgb, None, T)))
         veh.step(expert(veh.state))
     t, q = np.array(true), np.array(pred)
-    out: dict = {"model": str(a.model), "route": a.route, "frames": len(t), "lookahead_m": L}
-    for name, m in (("left bend", t < -0.3), ("straight", np.abs(t) <= 0.3), ("right bend", t > 0.3)):
+    out: dict = {"model": str(a.model), "route": a.route, "frames": len(t), "lookahead_m": L,
+                 "training_drive": training_drive(a.model)}
+    for name, sel in STRETCHES:
+        m = sel(t)
         if m.sum() < 3:
             continue
         slope = float(np.polyfit(t[m], q[m], 1)[0]) if np.ptp(t[m]) > 0.2 else None
