@@ -127,7 +127,9 @@ Steering: `dataset` turns the predicted Δx into δ = atan(α·Δx) with the dat
 κ = 2Δx/(L² + 2aL), for the simulated car whose camera sits a = 1.25 m ahead of its rear
 axle: the same models, 1.5x less steering per metre of Δx. With the camera taken for the
 axle a car steered by its own true labels cuts a 10 m bend by 0.5 m, with a counted by 0.07 m
-(tests/test_labels.py).
+(tests/test_labels.py). What the models lack: along the evaluation route their Δx leans
+0.4 m left of the truth on straights (`dashcam_bias_probe.md`), so the larger gain helps
+them in right bends and hurts them in left ones.
 
 | town | steering | ratio on lane | per start (mean over seeds) | per seed |
 |---|---|---|---|---|
