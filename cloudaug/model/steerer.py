@@ -136,9 +136,8 @@ class Steerer:
         # older checkpoints have no lookahead_m: take it from the dataset's labels config
         lookahead = ckpt.get("lookahead_m") or ((ckpt.get("dataset_config") or {}).get("labels") or {}).get("lookahead_m")
         limit = ckpt["max_steer_rad"] if max_steer_rad is None else max_steer_rad
-        if camera_ahead_m is None:
-            labels = (ckpt.get("dataset_config") or {}).get("labels") or {}
-            camera_ahead_m = float(ckpt.get("camera_ahead_m", labels.get("camera_ahead_m", 0.0)))
+        if camera_ahead_m is None:                   # train stores the labels' (older checkpoints: 0)
+            camera_ahead_m = float(ckpt.get("camera_ahead_m", 0.0))
         return cls(model, _clouds_config(ckpt["clouds"]), cam, ckpt["alpha"], limit,
                    ckpt["num_points"], depth_model=depth_model, depth_mode=depth, frame_size=frame_size,
                    depth_scale=float(ckpt.get("depth_scale", 1.0)), seed=seed, bf16=bf16,
