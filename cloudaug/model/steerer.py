@@ -44,6 +44,12 @@ def _clouds_config(d: dict) -> CloudsConfig:
     return CloudsConfig(**{k: v for k, v in d.items() if k in names})
 
 
+def _camera_ahead(a: float) -> float:
+    if not a >= 0:
+        raise CloudaugError(f"camera_ahead_m must be >= 0 (the camera's distance ahead of the rear axle), got {a}")
+    return float(a)
+
+
 class Steerer:
     """Callable policy ``steerer(rgb, depth=None, T_wc=None) -> steering (rad)`` (or, with
     ``output="dx"`` / ``"curvature"``, Δx in metres / κ in 1/m).
@@ -82,10 +88,7 @@ class Steerer:
         self.max_steer_rad = float(max_steer_rad)
         self.lookahead_m = float(lookahead_m) if lookahead_m else None
         self.wheelbase_m = float(wheelbase_m) if wheelbase_m is not None else None
-        if not camera_ahead_m >= 0:
-            raise CloudaugError(f"camera_ahead_m must be >= 0 (the camera's distance ahead of the rear axle), "
-                                f"got {camera_ahead_m}")
-        self.camera_ahead_m = float(camera_ahead_m)
+        self.camera_ahead_m = _camera_ahead(camera_ahead_m)
         self.output = output
         self.num_points = int(num_points)
         self.depth_model = depth_model
@@ -148,10 +151,9 @@ class Steerer:
         limit (the dataset's α and limit are another car's, or a hand-set gain)."""
         if not self.lookahead_m:
             raise CloudaugError("steering for a vehicle needs the look-ahead distance; this checkpoint stores none")
-        if not (wheelbase_m > 0 and camera_ahead_m >= 0):
-            raise CloudaugError(f"vehicle geometry: wheelbase must be > 0 and the camera's distance ahead of the "
-                                f"rear axle >= 0, got {wheelbase_m} and {camera_ahead_m}")
-        self.wheelbase_m, self.camera_ahead_m = float(wheelbase_m), float(camera_ahead_m)
+        if not wheelbase_m > 0:
+            raise CloudaugError(f"vehicle geometry: the wheelbase must be > 0, got {wheelbase_m}")
+        self.wheelbase_m, self.camera_ahead_m = float(wheelbase_m), _camera_ahead(camera_ahead_m)
         if max_steer_rad is not None:
             self.max_steer_rad = float(max_steer_rad)
         return self
