@@ -442,8 +442,8 @@ class DashcamView:
             rgb, depth = self.renderer.render(T_wc)
             img = self.blur(rgb, depth, T_rel)
             self._last = (np.array(T_wc), img, depth)
-        frame = cv2.remap(img, cams.map_x, cams.map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
-                          borderValue=0)
+        frame: np.ndarray = cv2.remap(img, cams.map_x, cams.map_y, cv2.INTER_LINEAR,
+                                      borderMode=cv2.BORDER_CONSTANT, borderValue=0)
         frame[self.mask] = self.hood[self.mask]
         e = self.exposure[min(self.i, len(self.exposure) - 1)]
         frame *= ((e[0] * e[1:]) ** (1.0 / 2.2)).astype(np.float32)

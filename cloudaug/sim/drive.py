@@ -316,7 +316,8 @@ def evaluate(policy: str | Policy, town: str | Town = "town01", episodes: int | 
             ep["path"] = np.round(np.array(path), 3).tolist()
         eps.append(ep)
     return {"town": t.name, "policy": _policy_name(policy), "frames": int(frames), "noise": float(noise),
-            "seed": int(seed), "ratio_on_lane": float(np.mean([x["ratio_on_lane"] for x in eps])),
+            "seed": int(seed),
+            "ratio_on_lane": float(np.mean(np.array([x["ratio_on_lane"] for x in eps], dtype=np.float64))),
             "episodes": eps, **({"traffic": int(traffic)} if int(traffic) > 0 else {})}
 
 
