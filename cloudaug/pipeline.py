@@ -110,7 +110,8 @@ def _depth_stage(seq: Sequence, T_wc: np.ndarray, points_world, cfg: Config, wor
     is_gt = cfg.depth.source != "selfsup" and Path(cfg.depth.source).resolve() == gt_dir.resolve()
     if gt_dir.is_dir() and not is_gt:
         from cloudaug.io.depthfiles import read_depth_folder
-        gt: np.ndarray | LazyStack = read_depth_folder(gt_dir, len(seq), res.depth.shape[1:], seq.frame_indices)
+        gt: np.ndarray | LazyStack = read_depth_folder(gt_dir, len(seq), (int(res.depth.shape[1]), int(res.depth.shape[2])),
+                                                                 seq.frame_indices)
         gt = _gt_depth_for(seq, gt)
         if static is not None:
             gt = np.array(gt)
@@ -273,6 +274,8 @@ def prepare_drive(item: tuple[int, str, str, str, bool], cfg: Config) -> Prepare
         work.mkdir(parents=True, exist_ok=True)
         q_frames = _frames_stage(seq, cfg, work, progress)
         T_wc, points_world, q_poses, stopped = _poses_stage(seq, cfg, work, progress)
+        if "self_calibration" in q_poses:      # the poses' lens check undistorted the frames
+            q_frames["self_calibration"] = q_poses.pop("self_calibration")
         depth, q_depth = _depth_stage(seq, T_wc, points_world, cfg, work, progress)
         clouds, sizes = edge_clouds(seq, depth, cfg, work / f"clouds-{os.getpid()}-{index:03d}.f32", progress)
         try:

@@ -56,9 +56,9 @@ def fake_sequence(tmp_path, images):
                            frame_names=[f"{i}.png" for i in range(len(images))], frame_indices=np.arange(len(images)))
 
 
-def stand_in_sfm(T_true, flagged, calls):
+def stand_in_sfm(T_true, flagged, calls, camera=lambda sequence, refine: {}):
     """A `_run_sfm` that 'registers' every keyframe at its true pose; `flagged(call)` says
-    whether the model checks flag this attempt."""
+    whether the model checks flag this attempt, `camera` what the model's camera is."""
     def run(sequence, cfg, root, keys, refine, seed, progress, timings, times=None):
         k = len(calls)
         calls.append({"min_flow": cfg.keyframe_min_flow_px, "parallax": cfg.keyframe_min_parallax_px,
@@ -70,7 +70,8 @@ def stand_in_sfm(T_true, flagged, calls):
                 "mean_reproj_error_px": 0.3, "problems": problems, "seconds": 0.0}
                for m in (("incremental", "global") if problems and cfg.fallback else ("incremental",))]
         return {"mapper": att[-1]["mapper"], "num_models": 1, "attempts": att, "checks": checks,
-                "mean_reproj_error_px": 0.3, "mean_track_length": 3.0, "num_points3D": 0, "camera": {},
+                "mean_reproj_error_px": 0.3, "mean_track_length": 3.0, "num_points3D": 0,
+                "camera": camera(sequence, refine),
                 "poses": {int(i): T_true[int(i)] for i in keys}, "points": np.zeros((0, 3))}
     return run
 
@@ -196,6 +197,70 @@ def test_flagged_poses_try_the_remedies_then_stop_with_the_attempts(tmp_path, mo
     monkeypatch.setattr(pp, "_run_sfm", stand_in_sfm(T, lambda k: True, calls))
     res = pp.estimate_poses(seq, PosesConfig(scale="none", accept_flagged=True), tmp_path / "w", progress=False)
     assert len(calls) == 1 and res.quality["warnings"] == ["abrupt speed change at frames [20]"]
+
+
+def test_lens_check_measures_focal_and_corner_distortion_of_the_refined_camera():
+    """The corner shift is what OpenCV's projection with that k gives the frame's farthest
+    corner ray; a pinhole-refined camera close to the frames' passes, 4 % of focal does not."""
+    import cv2
+
+    from cloudaug.geometry import Camera
+    cam = Camera.from_fov(640, 360, 90.0)
+    f, k = 321.0, -0.004
+    q = pp.lens_check({"model": "SIMPLE_RADIAL", "params": [f, 319.5, 179.5, k]}, cam)
+    ray = np.array([[[-319.5 / f, -179.5 / f, 1.0]]])            # through pixel (0, 0) without distortion
+    K = np.array([[f, 0, 319.5], [0, f, 179.5], [0, 0, 1]])
+    px, _ = cv2.projectPoints(ray, np.zeros(3), np.zeros(3), K, np.array([k, 0, 0, 0.0]))
+    assert q["corner_px"] == pytest.approx(np.hypot(*px.ravel()), rel=1e-6)   # (0, 0) moved by the radial term
+    assert q["focal_diff_pct"] == pytest.approx(100 * (321 / 320 - 1)) and q["disagrees"]    # 1.9 px at the corner
+    assert not pp.lens_check({"model": "SIMPLE_RADIAL", "params": [321.0, 319.5, 179.5, -0.001]}, cam)["disagrees"]
+    assert pp.lens_check({"model": "SIMPLE_RADIAL", "params": [333.0, 319.5, 179.5, 0.0]}, cam)["disagrees"]
+    assert pp.lens_check({"model": "PINHOLE", "params": [320.0, 320.0, 319.5, 179.5]}, cam) is None
+    assert pp.lens_check({}, cam) is None
+
+
+def test_a_refined_lens_far_from_the_guess_self_calibrates_then_maps_again(tmp_path, monkeypatch):
+    """No intrinsics.json, a --fov guess 20 % off: SfM refines the truth, so the frames are
+    self-calibrated from the refined focal and mapped again with the intrinsics held, before
+    any other check (the wrong lens also flags the first model)."""
+    from cloudaug.poses import selfcal
+    x, T, imgs = drive_with_stop()
+    seq = fake_sequence(tmp_path, imgs)
+    (tmp_path / "intrinsics.json").unlink()                   # the lens is only the guess
+    true_f = 1.2 * seq.camera.fx
+    calls, guesses = [], []
+
+    def camera(sequence, refine):                 # SfM refines the true focal from any guess
+        return ({"model": "SIMPLE_RADIAL", "params": [true_f, 99.5, 59.5, 0.0]} if refine
+                else {"model": "PINHOLE", "params": [sequence.camera.fx] * 2 + [99.5, 59.5]})
+    monkeypatch.setattr(pp, "_run_sfm", stand_in_sfm(T, lambda k: k == 0, calls, camera))
+
+    def fake_self_calibrate(sequence, cfg, work, progress=True, seed=0):
+        guesses.append(sequence.camera.fx)
+        sequence.camera = sequence.camera            # undistorted into the estimated pinhole
+        return {"focal_px": true_f, "lens": {"fx": true_f}}
+    monkeypatch.setattr(selfcal, "self_calibrate", fake_self_calibrate)
+    res = pp.estimate_poses(seq, PosesConfig(scale="none"), tmp_path / "w", progress=False)
+    assert guesses == [pytest.approx(true_f)]                  # from the focal SfM refined
+    assert [(c["refine"], c["root"].name) for c in calls] == [(True, "poses"), (False, "recalibrated")]
+    q = res.quality
+    assert q["lens_check"]["disagrees"] and q["lens_check"]["focal_diff_pct"] == pytest.approx(20.0)
+    assert q["self_calibration"]["focal_px"] == true_f and q["intrinsics"] == "fixed" and q["remedy"] is None
+    # the guess close to the truth: no self-calibration, the check is reported
+    calls.clear()
+    true_f = 1.01 * seq.camera.fx
+    monkeypatch.setattr(pp, "_run_sfm", stand_in_sfm(T, lambda k: False, calls, camera))
+    res = pp.estimate_poses(seq, PosesConfig(scale="none"), tmp_path / "w2", progress=False)
+    assert len(calls) == 1 and len(guesses) == 1 and not res.quality["lens_check"]["disagrees"]
+    assert "self_calibration" not in res.quality
+    # a failing self-calibration is a clear error naming the disagreement
+    true_f = 1.2 * seq.camera.fx
+
+    def failing(sequence, cfg, work, progress=True, seed=0):
+        raise CloudaugError("self-calibration failed: incremental: 3/40 keyframes")
+    monkeypatch.setattr(selfcal, "self_calibrate", failing)
+    with pytest.raises(CloudaugError, match=r"disagrees with it \(focal \+20.0 %.*3/40 keyframes"):
+        pp.estimate_poses(seq, PosesConfig(scale="none"), tmp_path / "w3", progress=False)
 
 
 def test_generate_writes_no_dataset_on_flagged_poses(tmp_path, monkeypatch):

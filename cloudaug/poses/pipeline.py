@@ -37,6 +37,14 @@ MAPPERS = ("incremental", "global")
 CACHE_VERSION = 2
 STOP_FLOW_PX = 0.5      # a stop: the image stays within this median motion ...
 STOP_MIN_S = 1.0        # ... for at least this long (keyframes by parallax only)
+# When the intrinsics were only a guess (--fov), SfM refines a SIMPLE_RADIAL camera (f, cx,
+# cy, k); the frames are taken through the guess, so a refined camera this far from it means
+# depth and clouds would be built through the wrong lens: the focal length, and the shift
+# the radial term gives the farthest corner. On a 150-frame pinhole drive of town01 (640x360,
+# 90 deg) the refined camera lay within 0.4 % and 0.5 px of the truth from the right FOV,
+# and found f within 0.3 % from a 100 deg guess (16 % off).
+LENS_FOCAL_TOL = 0.03
+LENS_CORNER_TOL_PX = 1.0
 
 
 @dataclass
@@ -206,6 +214,20 @@ def model_checks(rec, db_path: Path, name_to_frame: dict[str, int], times: np.nd
             "problems": problems}
 
 
+def lens_check(model_camera: dict | None, camera) -> dict | None:
+    """How far the camera SfM refined (`colmap.model_camera`) lies from `camera`, the one the
+    frames are stored with; None when the model's camera is not the refined SIMPLE_RADIAL."""
+    if not model_camera or model_camera.get("model") != "SIMPLE_RADIAL":
+        return None
+    f, cx, cy, k = (float(v) for v in model_camera["params"][:4])
+    r = np.hypot(max(cx, camera.width - 1 - cx), max(cy, camera.height - 1 - cy)) / f   # farthest corner
+    corner_px = f * abs(k) * r ** 3
+    focal_diff = f / camera.fx - 1
+    return {"focal_px": f, "frames_focal_px": float(camera.fx), "focal_diff_pct": 100 * focal_diff, "k": k,
+            "corner_px": float(corner_px),
+            "disagrees": bool(abs(focal_diff) > LENS_FOCAL_TOL or corner_px > LENS_CORNER_TOL_PX)}
+
+
 # ----------------------------------------------------------------------------- cache
 
 class _Cache:
@@ -262,8 +284,8 @@ def _run_sfm(sequence, cfg: PosesConfig, root: Path, keys: np.ndarray, refine: b
     image_dir = root / "images"
     db_path = root / "database.db"
     static = getattr(sequence, "static_mask", None)      # the car's hood: no features there
-    sfm_key = _fingerprint("sfm", [int(k) for k in keys], refine, cfg.match_overlap, cfg.quadratic_overlap,
-                           cfg.max_features, *([times.tolist()] if times is not None else []),
+    sfm_key = _fingerprint("sfm", [int(k) for k in keys], refine, sequence.camera.K, cfg.match_overlap,
+                           cfg.quadratic_overlap, cfg.max_features, *([times.tolist()] if times is not None else []),
                            *([np.packbits(static)] if static is not None else []))
     cache = _Cache(root, sfm_key)
     names = [colmap.image_name(int(i)) for i in keys]
@@ -423,11 +445,31 @@ def _flagged_error(tried: list[tuple[str, dict]]) -> CloudaugError:
         "to write the dataset anyway (its trajectory is then suspect)")
 
 
+def _recalibrate(sequence, cfg: PosesConfig, work: Path, lens: dict, progress: bool, seed: int) -> dict:
+    """Self-calibration (poses/selfcal.py) from the focal SfM refined: undistorts `sequence`
+    in place, as `poses.self_calibrate` does before poses; its report."""
+    from cloudaug.geometry import Camera
+    from cloudaug.poses.selfcal import self_calibrate
+    _say(progress, f"the lens SfM refined disagrees with the frames' camera (focal {lens['focal_diff_pct']:+.1f} %, "
+                   f"distortion {lens['corner_px']:.1f} px at the corners): self-calibrating from f = "
+                   f"{lens['focal_px']:.1f} px, then SfM again")
+    cam = sequence.camera
+    f = lens["focal_px"]
+    sequence.camera = Camera(np.array([[f, 0, cam.cx], [0, f, cam.cy], [0, 0, 1]]), cam.width, cam.height)
+    try:
+        return self_calibrate(sequence, cfg, work, progress=progress, seed=seed)
+    except CloudaugError as e:
+        raise CloudaugError(f"the lens SfM refined from the --fov guess disagrees with it (focal "
+                            f"{lens['focal_diff_pct']:+.1f} %, distortion {lens['corner_px']:.1f} px at the corners), "
+                            f"and self-calibration failed: {e}") from None
+
+
 def _sfm_with_remedies(sequence, cfg: PosesConfig, root: Path, seed: int, progress: bool, timings: dict):
     """Keyframes and SfM; when the model checks flag the chosen model, the remedies of
     `remedy_plans`, each in its own cache folder. Returns ((keys, flow, stopped, clock),
     refine, model, remedy name or None); raises when every attempt is flagged, unless poses.accept_flagged."""
     from cloudaug.poses import windows   # a long drive: overlapping windows joined by Sim(3)
+    from cloudaug.poses.selfcal import _intrinsics_known
 
     def sfm(c, where, kf, r):
         if windows.use_windows(c, len(kf[0])):
@@ -437,6 +479,17 @@ def _sfm_with_remedies(sequence, cfg: PosesConfig, root: Path, seed: int, progre
     refine = _refine_intrinsics(sequence, cfg)
     kf = _keyframes(sequence, cfg, timings, progress)
     model = sfm(cfg, root, kf, refine)
+    guessed = refine and not (getattr(sequence, "intrinsics_known", False) or _intrinsics_known(sequence))
+    lens = lens_check(model.get("camera"), sequence.camera) if guessed else None
+    if lens is not None and lens["disagrees"]:
+        # Checked first: a wrong lens also bends the two-view rotations the other checks use.
+        calibration = _recalibrate(sequence, cfg, root / "selfcal", lens, progress, seed)
+        refine = False
+        kf = _keyframes(sequence, cfg, timings, progress)
+        model = sfm(cfg, root / "recalibrated", kf, refine)
+        model["self_calibration"] = calibration
+    if lens is not None:
+        model["lens_check"] = lens
     if not model["checks"]["problems"] or getattr(cfg, "accept_flagged", False):
         return kf, refine, model, None
     tried = [("as configured", model)]
@@ -587,6 +640,8 @@ def poses_from_colmap(sequence, cfg: PosesConfig, work_dir: Path, progress: bool
         "max_interpolation_gap": max_gap,
         "intrinsics": "refined" if refine else "fixed",
         "camera": model["camera"],
+        **({"lens_check": model["lens_check"]} if "lens_check" in model else {}),
+        **({"self_calibration": model["self_calibration"]} if "self_calibration" in model else {}),
         "attempts": attempts,
         "remedy": remedy,
         "rotation_jumps": checks["rotation_jumps"],
