@@ -140,6 +140,13 @@ def test_pulling_away_from_a_stop_is_no_speed_jump_with_stops_but_a_long_step_is
     T2 = T.copy()
     T2[120:, 0, 3] += 2.0                              # one step 6x too long in a broken model
     assert translation_jumps(T2, times, two_sided=True) == [120]
+    # a drive that ends braking into the stop, or starts pulling away: no jump at its ends ...
+    end, start = slice(0, len(d) + 1), slice(len(d), None)
+    assert translation_jumps(T[end], times[end], two_sided=True) == []
+    assert translation_jumps(T[start], times[start], two_sided=True) == []
+    T3 = T[end].copy()
+    T3[-1, 0, 3] += 2.0                                # ... but a long last step is one
+    assert translation_jumps(T3, times[end], two_sided=True) == [len(d)]
 
 
 def test_frames_of_a_stop_get_the_stop_pose(tmp_path, monkeypatch):

@@ -160,10 +160,11 @@ def translation_jumps(T_wc: np.ndarray, times: np.ndarray, ratio: float = 3.0, w
     """Frames whose speed differs from the local median speed by more than `ratio` times.
 
     two_sided (with stops, keyframes by parallax): only a step faster than `ratio` times the
-    median of the `window` steps before and the median of those after alike counts. Braking
-    into a stop and pulling away from it make slow steps next to fast ones (the last 10 cm
-    before standing still take three times as long as the 10 cm before them); a broken
-    model's one long step still counts, a collapsed stretch is the scale-drift check's."""
+    median of the `window` steps before and the median of those after alike counts (at the
+    drive's first and last step, the side there is). Braking into a stop and pulling away
+    from it make slow steps next to fast ones (the last 10 cm before standing still take
+    three times as long as the 10 cm before them), also where a drive starts or ends; a
+    broken model's one long step still counts, a collapsed stretch is the scale-drift check's."""
     c = np.asarray(T_wc)[:, :3, 3]
     if len(c) < 2 * window:
         return []
@@ -172,9 +173,9 @@ def translation_jumps(T_wc: np.ndarray, times: np.ndarray, ratio: float = 3.0, w
     out = []
     for i in range(len(v)):
         left, right = v[max(0, i - window): i], v[i + 1: i + 1 + window]
-        if two_sided and len(left) and len(right):
-            lo, hi = sorted((float(np.median(left)), float(np.median(right))))
-            if lo > 0.1 * ref and v[i] > ratio * hi:
+        if two_sided:
+            sides = [float(np.median(side)) for side in (left, right) if len(side)]
+            if min(sides) > 0.1 * ref and v[i] > ratio * max(sides):
                 out.append(int(i + 1))
             continue
         m = np.median(np.concatenate([left, right]))
