@@ -310,3 +310,27 @@ def test_real_flagged_model_stops_generate(tmp_path):
         generate([drive], tmp_path / "out.zarr", cfg, progress=False, work=tmp_path / "w")
     assert "Try:" in str(e.value)
     assert not (tmp_path / "out.zarr").exists()
+
+
+@pytest.mark.slow
+def test_a_wrong_fov_guess_self_calibrates_to_the_true_focal(tmp_path):
+    """A 90-degree pinhole drive of town01 loaded with a 110-degree guess (f 29 % short) and
+    no intrinsics.json: SfM refines the focal (to 7 % of the truth), the lens check
+    self-calibrates from it and the frames end up taken through a focal near the truth."""
+    from cloudaug.config import FramesConfig
+    from cloudaug.geometry import Camera
+    from cloudaug.io.layouts import load_drive
+    true = Camera.from_fov(320, 180, 90.0)
+    rec = sim.record_drive(tmp_path / "rec", town="town01", frames=80, seed=0, camera=true)
+    (rec / "intrinsics.json").unlink()
+    seq = load_drive(rec, FramesConfig(width=320, height=180, fov_deg=110.0))
+    assert seq.camera.fx < 0.75 * true.fx
+    res = pp.estimate_poses(seq, PosesConfig(num_threads=1, keyframe_min_parallax_px=1.0), tmp_path / "w",
+                            progress=False)
+    q = res.quality
+    # refined from the guess, nearer the truth (on this short drive not all the way: the start)
+    assert q["lens_check"]["disagrees"] and abs(q["lens_check"]["focal_px"] / true.fx - 1) < 0.15
+    # 8 s of mostly straight driving at 320x180 pin the focal down to about 6 % (150
+    # frames at 640x360: 1 %, docs/results/lens_check.md); the guess was 30 % off
+    assert abs(q["self_calibration"]["focal_px"] / true.fx - 1) < 0.1, q["self_calibration"]
+    assert q["intrinsics"] == "fixed" and q["ate_pct_of_path"] < 1.0, q["ate_pct_of_path"]
