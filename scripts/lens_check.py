@@ -79,7 +79,11 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--work", type=Path, required=True)
     ap.add_argument("--out", type=Path, default=ROOT / "docs" / "results" / "lens_check")
+    ap.add_argument("--md-only", action="store_true", help="only write the .md from the .json")
     a = ap.parse_args()
+    if a.md_only:
+        write_md(json.loads(a.out.with_suffix(".json").read_text())["rows"], a.work, a.out)
+        return
     a.work.mkdir(parents=True, exist_ok=True)
     rows = []
     for kind, fov in CASES:
@@ -87,17 +91,21 @@ def main() -> None:
         print(json.dumps(rows[-1]), flush=True)
         a.out.with_suffix(".json").write_text(json.dumps({"command": "python scripts/lens_check.py --work "
                                                           + str(a.work), "rows": rows}, indent=1))
+    write_md(rows, a.work, a.out)
 
+
+def write_md(rows: list[dict], work: Path, out: Path) -> None:
     def f(v, fmt):
         return "—" if v is None else format(v, fmt)
     lines = ["# The poses' lens check (issue 16)", "",
-             f"Made by `OMP_NUM_THREADS=1 python scripts/lens_check.py --work {a.work}` (see the script's docstring).",
+             f"Made by `OMP_NUM_THREADS=1 python scripts/lens_check.py --work {work}` (see the script's docstring).",
              "Guess: the --fov the frames are loaded with (no intrinsics.json). Refined: the SIMPLE_RADIAL camera "
              "the first SfM model refined, vs the guess, and the shift its k gives the farthest corner. Lens: the "
              "focal the frames are taken through in the end (self-calibration's, else the guess), vs the truth; "
-             "stored: the pinhole the frames are undistorted into (balance 0: no black border, so a lens with "
-             "distortion gives a longer focal), the K of the dataset. Lines: 3D straight lines after undistortion "
-             "(dash-cam only: its true lens lies beside it).", "",
+             "stored: the focal of the pinhole the frames are undistorted into, the K of the dataset (balance 0: "
+             "no black border, so it differs from the lens's where there is distortion). Lines: RMS of 3D straight "
+             "lines after undistortion (dash-cam only: its true lens lies beside it). s: seconds of the poses "
+             "stage in the run that wrote the table (a case resumed from an earlier run's cache takes seconds).", "",
              "| recording | --fov | guess vs truth % | refined f vs guess % | corner px | self-calibrated | "
              "lens f vs truth % | stored f px | lines px RMS | ATE % of path | s |",
              "|---|---|---|---|---|---|---|---|---|---|---|"]
@@ -111,7 +119,7 @@ def main() -> None:
                      f"{'yes' if r['self_calibrated'] else 'no'} | {r['lens_focal_err_pct']:+.2f} | "
                      f"{r['stored_focal_px']:.1f} | "
                      f"{f(r['line_rms_px'], '.2f')} | {f(r['ate_pct_of_path'], '.3f')} | {r['seconds']:.0f} |")
-    a.out.with_suffix(".md").write_text("\n".join(lines) + "\n")
+    out.with_suffix(".md").write_text("\n".join(lines) + "\n")
 
 
 if __name__ == "__main__":
