@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from cloudaug import CloudaugError
-from cloudaug.io.hood import detect_static_mask, mask_iou, read_mask
+from cloudaug.io.hood import decode_mask, detect_static_mask, encode_mask, mask_iou, read_mask
 
 sim = pytest.importorskip("cloudaug.sim")
 
@@ -64,6 +64,17 @@ def _frames_n(d, n):
                      for i in range(n)])
 
 
+def test_mask_runs_round_trip():
+    hood = painted_hood(96, 320)
+    for m in (hood, ~hood, np.zeros((4, 5), bool), np.ones((4, 5), bool), np.eye(7, dtype=bool)):
+        d = encode_mask(m)
+        np.testing.assert_array_equal(decode_mask(d), m)
+        assert sum(d["runs"]) == m.size and all(r > 0 for r in d["runs"][1:])
+    assert len(encode_mask(hood)["runs"]) < 2 * 96 + 2          # one hood run a row (rows run into each other)
+    with pytest.raises(CloudaugError, match="not 5x4"):
+        decode_mask({"width": 5, "height": 4, "runs": [3, 4]})
+
+
 def test_user_mask_file(tmp_path):
     hood = painted_hood(96, 320)
     cv2.imwrite(str(tmp_path / "m.png"), (hood * 255).astype(np.uint8))
@@ -103,6 +114,7 @@ def test_no_cloud_point_from_hood_pixels(hood_drive, tmp_path):
     from cloudaug.data import open_dataset
     from cloudaug.geometry import Camera
     from cloudaug.pipeline import generate
+    from cloudaug.sim.dashcam import dataset_static_mask
     d, hood = hood_drive
     drive = tmp_path / "drive"
     shutil.copytree(d, drive)
@@ -134,8 +146,12 @@ def test_no_cloud_point_from_hood_pixels(hood_drive, tmp_path):
             q = r.meta.quality
         if mask:                                          # the report says how much was masked
             assert q["frames"]["static_mask"]["area_fraction"] == pytest.approx(hood_s.mean(), abs=0.03)
+            # ... and carries the mask itself, for a model trained on it to leave out the same pixels
+            stored = dataset_static_mask(out)
+            assert stored.shape == (H, W) and stored[hood_s].mean() > 0.99 and mask_iou(stored, hood_s) >= 0.8
+            assert stored.sum() == q["frames"]["static_mask"]["pixels"]
         else:
-            assert "frames" not in q
+            assert "frames" not in q and dataset_static_mask(out) is None
     assert counts[None] > 100 and counts["auto"] == 0, counts
 
 

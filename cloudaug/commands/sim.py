@@ -106,32 +106,37 @@ def _dashcam_eval(town, pol, spec: str, camera: str, config_file, lens_file, hoo
     DashcamPolicy (undistort with the dataset's lens, no depth on the hood)."""
     import cv2
 
-    from cloudaug.sim.dashcam import DashcamPolicy, DashcamView, dataset_lens, load_dashcam_config
+    from cloudaug.sim.dashcam import (DashcamPolicy, DashcamView, dataset_lens, dataset_static_mask,
+                                      load_dashcam_config)
     cfg = load_dashcam_config(config_file, **({"lens": "fisheye"} if camera == "dashcam-fisheye" else {}))
     kw: dict = {"params": cfg.vehicle()}
     if isinstance(pol, str):                  # a scripted driver: only the dynamics change
         return pol, kw
     view = DashcamView(town, cfg, seed=seed)
     from cloudaug.io.calibration import Lens, read_calibration
+    from cloudaug.model.checkpoint import load_checkpoint
+    try:
+        ds = (load_checkpoint(Path(spec)).get("dataset") or {}).get("path")
+    except (CloudaugError, TypeError, KeyError):
+        ds = None
+    ds = ds if ds and Path(ds).exists() else None
     lens: Lens | None = None
     if lens_file:
         lens = read_calibration(lens_file)
     else:
-        try:
-            from cloudaug.model.checkpoint import load_checkpoint
-            ds = (load_checkpoint(Path(spec)).get("dataset") or {}).get("path")
-            lens = dataset_lens(ds) if ds and Path(ds).exists() else None
-        except (CloudaugError, TypeError, KeyError):
-            lens = None
+        lens = dataset_lens(ds) if ds else None
         if lens is None:
             raise CloudaugError(f"{spec}: its dataset's quality report holds no lens (or the dataset is gone); "
                                 "pass --lens CALIBRATION_FILE")
-    hood = view.mask
+    # the hood: --hood, else the static region the dataset's clouds left out, else the simulator's
+    hood = dataset_static_mask(ds) if ds else None
     if hood_file:
         m = cv2.imread(str(hood_file), cv2.IMREAD_GRAYSCALE)
         if m is None:
             raise CloudaugError(f"{hood_file}: cannot read the hood mask (PNG)")
         hood = m > 0
+    if hood is None:
+        hood = view.mask
     kw["view"] = view
     return DashcamPolicy(pol, lens, view.cameras.pinhole, hood), kw
 
@@ -161,7 +166,8 @@ def _dashcam_eval(town, pol, spec: str, camera: str, config_file, lens_file, hoo
               help="Calibration file the model undistorts dash-cam frames with [default: the lens in its dataset's "
                    "quality report].")
 @click.option("--hood-mask", type=click.Path(dir_okay=False), default=None,
-              help="PNG mask (non-zero = hood) of the dash-cam frames the model ignores [default: the camera's hood].")
+              help="PNG mask (non-zero = hood) of the dash-cam frames the model ignores [default: the static "
+                   "region of the model's dataset (frames.mask), else the camera's hood].")
 @click.option("--steering", type=click.Choice(["dataset", "vehicle"]), default="dataset", show_default=True,
               help="How a PointNet model turns its Δx into a steering angle: the dataset's atan(α·Δx), or "
                    "atan(W·κ) for the simulated car (its wheelbase W, camera position and limit; "

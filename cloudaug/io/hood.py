@@ -128,8 +128,33 @@ def find_gt_mask(sequence) -> Path | None:
     return None
 
 
+def encode_mask(mask: np.ndarray) -> dict:
+    """A bool mask as JSON: its size and the run lengths of its rows, read one after the
+    other, starting with a run of False (a hood's few runs a row stay small in a dataset's
+    attributes)."""
+    flat = np.asarray(mask, bool).ravel()
+    edges = np.flatnonzero(np.diff(flat.astype(np.int8))) + 1
+    bounds = np.r_[0, edges, flat.size]
+    runs = np.diff(bounds).tolist()
+    if flat.size and flat[0]:
+        runs = [0] + runs
+    return {"width": int(mask.shape[1]), "height": int(mask.shape[0]), "runs": [int(r) for r in runs]}
+
+
+def decode_mask(d: dict) -> np.ndarray:
+    """The (H, W) bool mask of `encode_mask`."""
+    runs = np.asarray(d["runs"], dtype=np.int64)
+    w, h = int(d["width"]), int(d["height"])
+    if runs.sum() != w * h:
+        raise CloudaugError(f"static mask runs cover {int(runs.sum())} pixels, not {w}x{h}")
+    values = np.arange(len(runs)) % 2 == 1
+    return np.repeat(values, runs).reshape(h, w)
+
+
 def static_mask(sequence, spec: str | None) -> tuple[np.ndarray | None, dict]:
-    """(mask or None, quality) for frames.mask = spec (None, 'auto' or a PNG path)."""
+    """(mask or None, quality) for frames.mask = spec (None, 'auto' or a PNG path). The
+    quality holds the mask itself (`mask`, `encode_mask`, in the frames as loaded: before
+    any undistortion), so a model trained on the dataset can leave the same pixels out."""
     if spec is None:
         return None, {}
     H, W = sequence.images.shape[1:3]
@@ -144,4 +169,6 @@ def static_mask(sequence, spec: str | None) -> tuple[np.ndarray | None, dict]:
     if gt is not None:
         info["iou_vs_gt"] = mask_iou(mask, read_mask(gt, W, H))
         info["gt_path"] = str(gt)
+    if mask.any():
+        info["mask"] = encode_mask(mask)
     return (mask if mask.any() else None), info
