@@ -110,8 +110,8 @@ def _depth_stage(seq: Sequence, T_wc: np.ndarray, points_world, cfg: Config, wor
     is_gt = cfg.depth.source != "selfsup" and Path(cfg.depth.source).resolve() == gt_dir.resolve()
     if gt_dir.is_dir() and not is_gt:
         from cloudaug.io.depthfiles import read_depth_folder
-        gt: np.ndarray | LazyStack = read_depth_folder(gt_dir, len(seq), (int(res.depth.shape[1]), int(res.depth.shape[2])),
-                                                                 seq.frame_indices)
+        size = (int(res.depth.shape[1]), int(res.depth.shape[2]))
+        gt: np.ndarray | LazyStack = read_depth_folder(gt_dir, len(seq), size, seq.frame_indices)
         gt = _gt_depth_for(seq, gt)
         if static is not None:
             gt = np.array(gt)

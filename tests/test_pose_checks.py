@@ -230,6 +230,7 @@ def test_a_refined_lens_far_from_the_guess_self_calibrates_then_maps_again(tmp_p
     """No intrinsics.json, a --fov guess 20 % off: SfM refines the truth, so the frames are
     self-calibrated from the refined focal and mapped again with the intrinsics held, before
     any other check (the wrong lens also flags the first model)."""
+    from cloudaug.geometry import Camera
     from cloudaug.poses import selfcal
     x, T, imgs = drive_with_stop()
     seq = fake_sequence(tmp_path, imgs)
@@ -253,12 +254,20 @@ def test_a_refined_lens_far_from_the_guess_self_calibrates_then_maps_again(tmp_p
     q = res.quality
     assert q["lens_check"]["disagrees"] and q["lens_check"]["focal_diff_pct"] == pytest.approx(20.0)
     assert q["self_calibration"]["focal_px"] == true_f and q["intrinsics"] == "fixed" and q["remedy"] is None
+    # the recalibrated model flagged too: a remedy's model is taken, with the lens report
+    calls.clear()
+    seq.camera = Camera.from_fov(200, 120, 90.0)
+    monkeypatch.setattr(pp, "_run_sfm", stand_in_sfm(T, lambda k: k < 2, calls, camera))
+    res = pp.estimate_poses(seq, PosesConfig(scale="none"), tmp_path / "w1", progress=False)
+    assert [c["root"].name for c in calls] == ["poses", "recalibrated", "remedy-1"]
+    assert res.quality["remedy"].startswith("keyframes by parallax") and "focal_px" in res.quality["self_calibration"]
+    assert res.quality["lens_check"]["disagrees"]
     # the guess close to the truth: no self-calibration, the check is reported
     calls.clear()
     true_f = 1.01 * seq.camera.fx
     monkeypatch.setattr(pp, "_run_sfm", stand_in_sfm(T, lambda k: False, calls, camera))
     res = pp.estimate_poses(seq, PosesConfig(scale="none"), tmp_path / "w2", progress=False)
-    assert len(calls) == 1 and len(guesses) == 1 and not res.quality["lens_check"]["disagrees"]
+    assert len(calls) == 1 and len(guesses) == 2 and not res.quality["lens_check"]["disagrees"]
     assert "self_calibration" not in res.quality
     # a failing self-calibration is a clear error naming the disagreement
     true_f = 1.2 * seq.camera.fx

@@ -68,8 +68,8 @@ def median_scale_sfm(depth: np.ndarray | LazyStack, points_world: np.ndarray, T_
                      max_depth: float = 80.0) -> dict | None:
     """Median over frames of median(z_sfm / z_pred) at the projected sparse points."""
     ratios, n = [], 0
-    for f, v, u, z in sfm_depth_samples(points_world, T_wc, camera, (int(depth.shape[1]), int(depth.shape[2])),
-                                              max_depth):
+    size = (int(depth.shape[1]), int(depth.shape[2]))
+    for f, v, u, z in sfm_depth_samples(points_world, T_wc, camera, size, max_depth):
         d = depth[f, v, u]
         ok = np.isfinite(d) & (d > 0)
         if ok.sum() < 5:

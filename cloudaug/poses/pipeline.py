@@ -482,15 +482,14 @@ def _sfm_with_remedies(sequence, cfg: PosesConfig, root: Path, seed: int, progre
     model = sfm(cfg, root, kf, refine)
     guessed = refine and not (getattr(sequence, "intrinsics_known", False) or _intrinsics_known(sequence))
     lens = lens_check(model.get("camera"), sequence.camera) if guessed else None
+    lens_report = {"lens_check": lens} if lens is not None else {}     # kept whichever model is taken
     if lens is not None and lens["disagrees"]:
         # Checked first: a wrong lens also bends the two-view rotations the other checks use.
-        calibration = _recalibrate(sequence, cfg, root / "selfcal", lens, progress, seed)
+        lens_report["self_calibration"] = _recalibrate(sequence, cfg, root / "selfcal", lens, progress, seed)
         refine = False
         kf = _keyframes(sequence, cfg, timings, progress)
         model = sfm(cfg, root / "recalibrated", kf, refine)
-        model["self_calibration"] = calibration
-    if lens is not None:
-        model["lens_check"] = lens
+    model.update(lens_report)
     if not model["checks"]["problems"] or getattr(cfg, "accept_flagged", False):
         return kf, refine, model, None
     tried = [("as configured", model)]
@@ -503,6 +502,7 @@ def _sfm_with_remedies(sequence, cfg: PosesConfig, root: Path, seed: int, progre
             tried.append((name, str(e).split("; tried")[0]))
             continue
         tried.append((name, m))
+        m.update(lens_report)
         if not m["checks"]["problems"]:
             m["attempts"] = [dict(a, plan=n) for n, mm in tried if not isinstance(mm, str) for a in mm["attempts"]]
             return kf, r, m, name
