@@ -279,6 +279,45 @@ def test_a_refined_lens_far_from_the_guess_self_calibrates_then_maps_again(tmp_p
         pp.estimate_poses(seq, PosesConfig(scale="none"), tmp_path / "w3", progress=False)
 
 
+def test_sfm_failing_from_a_guess_self_calibrates_with_a_focal_sweep(tmp_path, monkeypatch):
+    """A --fov guess so far off that SfM registers too little: self-calibration with the
+    focal sweep (no guess), then SfM again; with known intrinsics the failure stands."""
+    from cloudaug.poses import selfcal
+    x, T, imgs = drive_with_stop()
+    seq = fake_sequence(tmp_path, imgs)
+    intrinsics = (tmp_path / "intrinsics.json").read_text()
+    (tmp_path / "intrinsics.json").unlink()
+    calls, swept = [], []
+    registered = stand_in_sfm(T, lambda k: False, calls)
+
+    def run(sequence, cfg, root, keys, refine, *args, **kw):
+        if refine:                                   # from the guess: too little registers
+            calls.append({"root": root, "refine": refine})
+            raise CloudaugError("camera pose estimation failed: 3 of 40 keyframes registered in the largest "
+                                "model (2 model(s)); tried incremental: 3/40")
+        return registered(sequence, cfg, root, keys, refine, *args, **kw)
+    monkeypatch.setattr(pp, "_run_sfm", run)
+
+    def fake_self_calibrate(sequence, cfg, work, progress=True, seed=0):
+        swept.append(getattr(sequence, "focal_unknown", False))
+        return {"focal_px": 123.0}
+    monkeypatch.setattr(selfcal, "self_calibrate", fake_self_calibrate)
+    res = pp.estimate_poses(seq, PosesConfig(scale="none"), tmp_path / "w", progress=False)
+    assert swept == [True] and [c["root"].name for c in calls] == ["poses", "recalibrated"]
+    assert res.quality["self_calibration"] == {"focal_px": 123.0} and "lens_check" not in res.quality
+
+    def failing(sequence, cfg, work, progress=True, seed=0):
+        raise CloudaugError("self-calibration with no focal guess: no starting FOV gave a model")
+    monkeypatch.setattr(selfcal, "self_calibrate", failing)
+    with pytest.raises(CloudaugError, match=r"SfM from the --fov guess failed \(camera pose estimation failed: 3 of "
+                                            r"40 .*\), and self-calibration failed: .*no starting FOV"):
+        pp.estimate_poses(seq, PosesConfig(scale="none"), tmp_path / "w2", progress=False)
+    # intrinsics known (refined on request): nothing to self-calibrate, the failure stands
+    (tmp_path / "intrinsics.json").write_text(intrinsics)
+    with pytest.raises(CloudaugError, match="^camera pose estimation failed: 3 of 40"):
+        pp.estimate_poses(seq, PosesConfig(scale="none", intrinsics="refine"), tmp_path / "w3", progress=False)
+
+
 def test_generate_writes_no_dataset_on_flagged_poses(tmp_path, monkeypatch):
     from pathlib import Path
 

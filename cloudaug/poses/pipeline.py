@@ -446,23 +446,28 @@ def _flagged_error(tried: list[tuple[str, dict]]) -> CloudaugError:
         "to write the dataset anyway (its trajectory is then suspect)")
 
 
-def _recalibrate(sequence, cfg: PosesConfig, work: Path, lens: dict, progress: bool, seed: int) -> dict:
-    """Self-calibration (poses/selfcal.py) from the focal SfM refined: undistorts `sequence`
-    in place, as `poses.self_calibrate` does before poses; its report."""
+def _recalibrate(sequence, cfg: PosesConfig, work: Path, lens: dict | None, failure: str | None, progress: bool,
+                 seed: int) -> dict:
+    """Self-calibration (poses/selfcal.py) of a --fov guess: from the focal SfM refined when
+    it disagrees with the guess (`lens`), from a focal sweep when SfM from the guess failed
+    (`failure`). Undistorts `sequence` in place, as `poses.self_calibrate` does before
+    poses; returns its report."""
     from cloudaug.geometry import Camera
     from cloudaug.poses.selfcal import self_calibrate
-    _say(progress, f"the lens SfM refined disagrees with the frames' camera (focal {lens['focal_diff_pct']:+.1f} %, "
-                   f"distortion {lens['corner_px']:.1f} px at the corners): self-calibrating from f = "
-                   f"{lens['focal_px']:.1f} px, then SfM again")
-    cam = sequence.camera
-    f = lens["focal_px"]
-    sequence.camera = Camera(np.array([[f, 0, cam.cx], [0, f, cam.cy], [0, 0, 1]]), cam.width, cam.height)
+    if lens is not None:
+        why = (f"the lens SfM refined from the --fov guess disagrees with it (focal {lens['focal_diff_pct']:+.1f} %, "
+               f"distortion {lens['corner_px']:.1f} px at the corners)")
+        _say(progress, f"{why}: self-calibrating from f = {lens['focal_px']:.1f} px, then SfM again")
+        cam, f = sequence.camera, lens["focal_px"]
+        sequence.camera = Camera(np.array([[f, 0, cam.cx], [0, f, cam.cy], [0, 0, 1]]), cam.width, cam.height)
+    else:
+        why = f"SfM from the --fov guess failed ({failure})"
+        _say(progress, f"{why}: self-calibrating with a focal sweep, then SfM again")
+        sequence.focal_unknown = True         # selfcal.estimate_lens sweeps starting FOVs
     try:
         return self_calibrate(sequence, cfg, work, progress=progress, seed=seed)
     except CloudaugError as e:
-        raise CloudaugError(f"the lens SfM refined from the --fov guess disagrees with it (focal "
-                            f"{lens['focal_diff_pct']:+.1f} %, distortion {lens['corner_px']:.1f} px at the corners), "
-                            f"and self-calibration failed: {e}") from None
+        raise CloudaugError(f"{why}, and self-calibration failed: {e}") from None
 
 
 def _sfm_with_remedies(sequence, cfg: PosesConfig, root: Path, seed: int, progress: bool, timings: dict):
@@ -479,13 +484,20 @@ def _sfm_with_remedies(sequence, cfg: PosesConfig, root: Path, seed: int, progre
 
     refine = _refine_intrinsics(sequence, cfg)
     kf = _keyframes(sequence, cfg, timings, progress)
-    model = sfm(cfg, root, kf, refine)
     guessed = refine and not (getattr(sequence, "intrinsics_known", False) or _intrinsics_known(sequence))
-    lens = lens_check(model.get("camera"), sequence.camera) if guessed else None
+    failure = None
+    try:
+        model = sfm(cfg, root, kf, refine)
+    except CloudaugError as e:
+        if not guessed:
+            raise
+        failure = str(e).split("; tried")[0]
+    lens = lens_check(model.get("camera"), sequence.camera) if guessed and failure is None else None
     lens_report = {"lens_check": lens} if lens is not None else {}     # kept whichever model is taken
-    if lens is not None and lens["disagrees"]:
+    if failure is not None or (lens is not None and lens["disagrees"]):
         # Checked first: a wrong lens also bends the two-view rotations the other checks use.
-        lens_report["self_calibration"] = _recalibrate(sequence, cfg, root / "selfcal", lens, progress, seed)
+        lens_report["self_calibration"] = _recalibrate(sequence, cfg, root / "selfcal", lens, failure, progress,
+                                                       seed)
         refine = False
         kf = _keyframes(sequence, cfg, timings, progress)
         model = sfm(cfg, root / "recalibrated", kf, refine)
