@@ -9,7 +9,7 @@ Two recordings of town01 (seed 0), each with its intrinsics.json removed: a pinh
 (640x360, 90 deg, 150 frames at 10 fps) and a dash-cam one (`cloudaug sim record --camera
 dashcam`, 640x360, k1 = -0.3, hood, a stop, 300 frames at 30 fps). Poses run as `generate`
 runs them (`poses.estimate_poses`, keyframes by parallax, the automatic hood mask for the
-dash-cam, `poses.self_calibrate` off) from each --fov guess; the figures are the first
+dash-cam, `poses.self_calibrate` off) from each --fov guess of CASES; the figures are the first
 model's lens check, whether it self-calibrated, and the stored camera's focal error.
 """
 from __future__ import annotations
@@ -30,7 +30,8 @@ from cloudaug.pipeline import _load_frames
 from cloudaug.poses import estimate_poses
 
 ROOT = Path(__file__).resolve().parents[1]
-CASES = [("pinhole", 90.0), ("pinhole", 100.0), ("pinhole", 75.0), ("dashcam", 100.0), ("dashcam", 85.0)]
+CASES = [("pinhole", 90.0), ("pinhole", 100.0), ("pinhole", 75.0), ("dashcam", 100.0), ("dashcam", 85.0),
+         ("dashcam", 50.0)]
 
 
 def record(work: Path, kind: str) -> tuple[Path, float]:
