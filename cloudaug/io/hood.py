@@ -135,10 +135,8 @@ def encode_mask(mask: np.ndarray) -> dict:
     flat = np.asarray(mask, bool).ravel()
     edges = np.flatnonzero(np.diff(flat.astype(np.int8))) + 1
     bounds = np.r_[0, edges, flat.size]
-    runs = np.diff(bounds).tolist()
-    if flat.size and flat[0]:
-        runs = [0] + runs
-    return {"width": int(mask.shape[1]), "height": int(mask.shape[0]), "runs": [int(r) for r in runs]}
+    runs = ([0] if flat.size and flat[0] else []) + np.diff(bounds).tolist()
+    return {"width": int(mask.shape[1]), "height": int(mask.shape[0]), "runs": runs}
 
 
 def decode_mask(d: dict) -> np.ndarray:

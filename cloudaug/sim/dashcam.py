@@ -527,24 +527,26 @@ class DashcamPolicy:
         return float(self.inner(img, d, T_wc))
 
 
+def _frames_quality(path: str | Path) -> dict:
+    """quality.frames of a dataset (lens, self-calibration, static mask); {} without it."""
+    from cloudaug.data import open_dataset
+    with open_dataset(path) as r:
+        q = r.attrs.get("quality") or {}
+    return q.get("frames") or {}
+
+
 def dataset_static_mask(path: str | Path) -> np.ndarray | None:
     """The static region (hood) a dataset's clouds left out, in its frames before
     undistortion (quality.frames.static_mask.mask, `io.hood.encode_mask`); None without one."""
-    from cloudaug.data import open_dataset
     from cloudaug.io.hood import decode_mask
-    with open_dataset(path) as r:
-        q = r.attrs.get("quality") or {}
-    d = ((q.get("frames") or {}).get("static_mask") or {}).get("mask")
+    d = (_frames_quality(path).get("static_mask") or {}).get("mask")
     return decode_mask(d) if d else None
 
 
 def dataset_lens(path: str | Path) -> Lens | None:
     """The lens a dataset's frames were undistorted with: quality.frames.lens (a calibration
     file) or quality.frames.self_calibration.lens (estimated); None when it has neither."""
-    from cloudaug.data import open_dataset
-    with open_dataset(path) as r:
-        q = r.attrs.get("quality") or {}
-    f = q.get("frames") or {}
+    f = _frames_quality(path)
     d = f.get("lens") or (f.get("self_calibration") or {}).get("lens")
     if not d:
         return None
