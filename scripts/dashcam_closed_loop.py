@@ -3,7 +3,7 @@
 frames → docs/results/dashcam_closed_loop.{md,json}, and `ratio_on_lane` in dashcam.json.
 
     python scripts/dashcam_closed_loop.py --work /tmp/dashcam [--seeds 0,1,2] [--towns town01,town02]
-        [--set trajectories.yaw_deg=[-6,6]] [--steering dataset,vehicle]
+        [--set trajectories.yaw_deg=[-6,6]] [--steering dataset,vehicle] [--results DIR]
 
 Needs WORK from `scripts/dashcam_results.py` (the recording WORK/rec, the dataset's work
 folder WORK/dashcam.zarr.work with its poses and self-supervised depth network). Then:
@@ -44,9 +44,14 @@ def main() -> None:
     ap.add_argument("--towns", default="town01,town02")
     ap.add_argument("--set", dest="sets", action="append", default=[], help="extra generate --set values")
     ap.add_argument("--steering", default="vehicle", help="sim eval --steering modes, comma-separated")
+    ap.add_argument("--results", type=Path, default=ROOT / "docs" / "results",
+                    help="folder of WORK's dashcam.json (scripts/dashcam_results.py --results); the outputs go there")
     a = ap.parse_args()
-    work, rec = a.work, a.work / "rec"
-    old = json.loads((ROOT / "docs" / "results" / "dashcam.json").read_text())["details"]["commands"]["generate"]
+    work, rec, res = a.work, a.work / "rec", a.results
+    details = json.loads((res / "dashcam.json").read_text())["details"]
+    if details["work"] != str(work):
+        sys.exit(f"{res / 'dashcam.json'} describes the recording in {details['work']}, not {work}")
+    old = details["commands"]["generate"]
     sets = [s.split(" ")[0] for s in old.split("--set ")[1:]] + a.sets
     ds = work / "closed_loop.zarr"
     gen = CLI + ["generate", str(rec / "drive.mp4"), "--out", str(ds), "--work", str(work / "dashcam.zarr.work"),
@@ -92,7 +97,6 @@ def main() -> None:
             x = out["towns"][town][steering]
             print(town, steering, x["mean"], x["ci95"], flush=True)
     out["commands"] = cmds
-    res = ROOT / "docs" / "results"
     (res / "dashcam_closed_loop.json").write_text(json.dumps(out, indent=2) + "\n")
     # dashcam.json's one figure: the mean over the towns' starts and seeds
     dash = json.loads((res / "dashcam.json").read_text())
@@ -102,20 +106,21 @@ def main() -> None:
                                         "seeds": out["seeds"], "steering": last, "from": "dashcam_closed_loop.json"}
     (res / "dashcam.json").write_text(json.dumps(dash, indent=2, default=float) + "\n")
     from dashcam_results import write_md      # this script's folder is on sys.path
-    write_md(dash)
+    write_md(dash, res)
+    res_arg = "" if res.resolve() == (ROOT / "docs" / "results").resolve() else f" --results {a.results}"
     rows = "\n".join(f"| {t} | {m} | {x['mean']:.3f} [{x['ci95'][0]:.2f}, {x['ci95'][1]:.2f}] | "
                      + " ".join(f"{v:.2f}" for v in x["starts"]) + " | " + " ".join(f"{v:.3f}" for v in x["seeds"])
                      + " |" for t, by in out["towns"].items() for m, x in by.items())
     (res / "dashcam_closed_loop.md").write_text(f"""# Dash-cam closed loop (issue 16)
 
 Made by `OMP_NUM_THREADS=1 python scripts/dashcam_closed_loop.py --work {work} --seeds {a.seeds} --towns {a.towns}
---steering {a.steering}{"".join(f" --set {s}" for s in a.sets)}`, which ran:
+--steering {a.steering}{"".join(f" --set {s}" for s in a.sets)}{res_arg}`, which ran:
 
     {cmds['generate']}
     {cmds['train']}        # one per seed
     {cmds['eval']}         # per model, town and steering
 
-The dataset is the one of `dashcam.md` (600 frames of 30-fps dash-cam video of town01, no
+The dataset is the one of `dashcam.md` ({details['frames']} frames of 30-fps dash-cam video of town01, no
 intrinsics.json, self-calibrated lens, automatic hood mask, COLMAP poses, self-supervised
 depth), synthesised again with the settings above. The policy drives from dash-cam frames
 (distorted, hood, exposure drift, noise, motion blur, 30 fps) and undistorts them with the
@@ -127,9 +132,7 @@ Steering: `dataset` turns the predicted Δx into δ = atan(α·Δx) with the dat
 κ = 2Δx/(L² + 2aL), for the simulated car whose camera sits a = 1.25 m ahead of its rear
 axle: the same models, 1.5x less steering per metre of Δx. With the camera taken for the
 axle a car steered by its own true labels cuts a 10 m bend by 0.5 m, with a counted by 0.07 m
-(tests/test_labels.py). What the models lack: along the evaluation route their Δx leans
-0.4 m left of the truth on straights (`dashcam_bias_probe.md`), so the larger gain helps
-them in right bends and hurts them in left ones.
+(tests/test_labels.py).
 
 | town | steering | ratio on lane | per start (mean over seeds) | per seed |
 |---|---|---|---|---|

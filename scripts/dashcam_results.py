@@ -1,7 +1,7 @@
 """Issue 16 figures on the simulator's dash-cam recording: docs/results/dashcam.md + .json.
 
     python scripts/dashcam_results.py --work /tmp/dashcam [--frames 600] [--size 640x360]
-        [--depth-steps 1000] [--no-record] [--ablation]
+        [--depth-steps 1000] [--no-record] [--no-generate] [--ablation] [--results DIR]
 
 1. records town01 with the dash-cam (`cloudaug sim record --camera dashcam`, a
    `--dashcam-config` for the frame size): distorted wide lens (k1 = -0.3), hood, exposure
@@ -40,14 +40,7 @@ KEYS = ("focal_err_pct", "line_rms_px", "registered_ratio", "ate_pct_of_path", "
         "ratio_on_lane")
 
 
-def run(cmd: list[str]) -> float:
-    print("+", " ".join(cmd), flush=True)
-    t = time.perf_counter()
-    subprocess.run(cmd, check=True)
-    return time.perf_counter() - t
-
-
-def run_or_error(cmd: list[str]) -> tuple[float, str | None]:
+def run(cmd: list[str]) -> tuple[float, str | None]:
     """(seconds, None) or, when the command fails, (seconds, its last error line): an
     ablation row whose generate stops (say, on poses its checks flag) reports why."""
     print("+", " ".join(cmd), flush=True)
@@ -140,6 +133,8 @@ def main() -> None:
     ap.add_argument("--no-record", action="store_true", help="reuse WORK/rec")
     ap.add_argument("--no-generate", action="store_true", help="report on WORK/dashcam.zarr as it is")
     ap.add_argument("--ablation", action="store_true", help="also generate with each handling step off")
+    ap.add_argument("--results", type=Path, default=ROOT / "docs" / "results",
+                    help="folder of dashcam.json and dashcam.md (default docs/results)")
     ap.add_argument("--steps", default=None,
                     help="with --ablation: only these rows of ABLATION (0-based, comma-separated), e.g. to run "
                          "rows in two processes at once")
@@ -155,7 +150,7 @@ def main() -> None:
     cmds["record"] = " ".join(["cloudaug"] + cmd[3:]) + f"   # dashcam.yaml: width: {w}, height: {h}"
     if not a.no_record:
         (work / "dashcam.yaml").write_text(f"width: {w}\nheight: {h}\n")
-        run(cmd)
+        must(run(cmd))
     ds = work / "dashcam.zarr"
     sets = ["poses.self_calibrate=true", "frames.mask=auto", "poses.keyframe_min_parallax_px=1",
             "depth.exposure_compensation=true", f"depth.steps={a.depth_steps}"]
@@ -166,9 +161,12 @@ def main() -> None:
     cmd = generate_cmd(ds, sets)
     env = " ".join(f"{k}={os.environ[k]}" for k in ("OMP_NUM_THREADS", "MKL_NUM_THREADS") if k in os.environ)
     cmds["generate"] = (env + " " if env else "") + " ".join(["cloudaug"] + cmd[3:])
-    seconds = None if a.no_generate else run(cmd)
-    out = ROOT / "docs" / "results"
+    seconds = None if a.no_generate else must(run(cmd))
+    out = a.results
+    out.mkdir(parents=True, exist_ok=True)
     old = json.loads((out / "dashcam.json").read_text()) if (out / "dashcam.json").is_file() else {}
+    if not same_recording(old, {"work": str(work), "frames": a.frames}):
+        old = {}                         # another recording's figures: none of them carries over
     if seconds is None:                  # reporting again: the generate time of the run that made it
         seconds = old.get("details", {}).get("generate_s")
     res, q = figures(ds, rec)
@@ -182,7 +180,7 @@ def main() -> None:
                                                       "rot_err_deg", "scale_error_pct", "remedy", "warnings")},
              "synthesis": q.get("synthesis", {}).get("frames_dropped")}
     report = {**res, "details": extra}
-    save(report)
+    save(report, out)
     if a.ablation:
         steps = {int(x) for x in a.steps.split(",")} if a.steps else set(range(len(ABLATION)))
         for i, (name, off) in enumerate(ABLATION.items()):
@@ -198,7 +196,7 @@ def main() -> None:
             # reporting again: the generate time of the run that made the row
             was = old.get("ablation", {}).get(name, {})
             t, err = (was.get("generate_s"), was.get("stopped")) if var_ds.exists() or was.get("stopped") else \
-                run_or_error(var_cmd)
+                run(var_cmd)
             if err:                          # generate stopped: the row says why, no figures
                 f, vq = {k: None for k in KEYS}, {"poses": {}}
             else:
@@ -208,15 +206,31 @@ def main() -> None:
                                                        "warnings": vq["poses"].get("warnings"),
                                                        **({"stopped": err} if err else {})}
             print(name, json.dumps(f), flush=True)
-            save(report)                     # row by row: a stopped run keeps what it measured
+            save(report, out)           # row by row: a stopped run keeps what it measured
     print(json.dumps(res, indent=2))
 
 
-def save(report: dict) -> None:
-    """dashcam.json and dashcam.md; ratio_on_lane as dashcam_closed_loop.py last wrote it
-    and ablation rows another run (--steps) wrote (either may run at the same time)."""
-    path = ROOT / "docs" / "results" / "dashcam.json"
+def must(result: tuple[float, str | None]) -> float:
+    """The seconds of a command that has to succeed."""
+    t, err = result
+    if err:
+        sys.exit(err)
+    return t
+
+
+def same_recording(report: dict, details: dict) -> bool:
+    d = report.get("details", {})
+    return d.get("work") == details["work"] and d.get("frames") == details["frames"]
+
+
+def save(report: dict, folder: Path) -> None:
+    """FOLDER/dashcam.json and dashcam.md; from what is there of the same recording:
+    ratio_on_lane as dashcam_closed_loop.py last wrote it and ablation rows another run
+    (--steps) wrote (either may run at the same time)."""
+    path = folder / "dashcam.json"
     now = json.loads(path.read_text()) if path.is_file() else {}
+    if not same_recording(now, report["details"]):
+        now = {}
     out = {**report, "ratio_on_lane": now.get("ratio_on_lane")}
     # the rows this run measured, and every other row as it is on disk (another --steps run's)
     mine, disk = report.get("ablation", {}), now.get("ablation", {})
@@ -226,7 +240,7 @@ def save(report: dict) -> None:
     if "ratio_on_lane" in now.get("details", {}):
         out["details"] = {**report["details"], "ratio_on_lane": now["details"]["ratio_on_lane"]}
     path.write_text(json.dumps(out, indent=2, default=float) + "\n")
-    write_md(out)
+    write_md(out, folder)
 
 
 def _cell(v) -> str:
@@ -235,8 +249,8 @@ def _cell(v) -> str:
     return str(v) if isinstance(v, int) else f"{v:.3g}"
 
 
-def write_md(report: dict) -> None:
-    """docs/results/dashcam.md from dashcam.json (also called by dashcam_closed_loop.py)."""
+def write_md(report: dict, folder: Path) -> None:
+    """FOLDER/dashcam.md from dashcam.json (also called by dashcam_closed_loop.py)."""
     d = report["details"]
     rows = [("full handling", report)] + list(report.get("ablation", {}).items())
     table = "\n".join(f"| {name} | " + " | ".join(_cell(r.get(k)) for k in KEYS) + " |" for name, r in rows)
@@ -253,10 +267,12 @@ def write_md(report: dict) -> None:
     runs_note = ("".join(f"{name}: {r['mapper']} mapper, generate {r['generate_s']} s. " for name, r in abl_rows.items()
                          if r.get("generate_s") and not r.get("stopped")) + stopped
                  + ("Not run: " + "; ".join(not_run) + " (`--steps`). " if abl_rows and not_run else ""))
-    (ROOT / "docs" / "results" / "dashcam.md").write_text(f"""# Dash-cam recording (issue 16)
+    res = "" if folder.resolve() == (ROOT / "docs" / "results").resolve() else \
+        f" --results {folder.resolve().relative_to(ROOT) if folder.resolve().is_relative_to(ROOT) else folder}"
+    (folder / "dashcam.md").write_text(f"""# Dash-cam recording (issue 16)
 
 Made by `OMP_NUM_THREADS=1 MKL_NUM_THREADS=1 nice -n 10 python scripts/dashcam_results.py --work {d['work']}
---frames {d['frames']} --size {d['size'][0]}x{d['size'][1]} --depth-steps {d['depth_steps']}{abl}`, which ran:
+--frames {d['frames']} --size {d['size'][0]}x{d['size'][1]} --depth-steps {d['depth_steps']}{abl}{res}`, which ran:
 
     {cmds['record']}
     {cmds['generate']}
