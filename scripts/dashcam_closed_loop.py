@@ -3,13 +3,14 @@
 frames → docs/results/dashcam_closed_loop.{md,json}, and `ratio_on_lane` in dashcam.json.
 
     python scripts/dashcam_closed_loop.py --work /tmp/dashcam [--seeds 0,1,2] [--towns town01,town02]
-        [--set trajectories.yaw_deg=[-6,6]] [--steering dataset,vehicle] [--results DIR]
+        [--set trajectories.yaw_deg=[-6,6]] [--steering dataset,vehicle] [--epochs 15] [--results DIR]
 
 Needs WORK from `scripts/dashcam_results.py` (the recording WORK/rec, the dataset's work
 folder WORK/dashcam.zarr.work with its poses and self-supervised depth network). Then:
 1. `cloudaug generate` the dash-cam drive again into WORK/closed_loop.zarr with the same
    settings plus `--set` ones, reusing the work folder (no SfM or depth training again);
-2. `cloudaug train --profile fast` one PointNet per seed (15 epochs, patience 15);
+2. `cloudaug train --profile fast` one PointNet per seed (15 epochs unless --epochs, patience
+   as many);
 3. `cloudaug sim eval MODEL --camera dashcam --depth selfsup` on every unseen start of each
    town: the policy gets distorted frames with hood, exposure drift, noise and blur at 30 fps
    and undistorts them with the lens the dataset estimated; `--steering` as in sim eval (each
@@ -44,6 +45,7 @@ def main() -> None:
     ap.add_argument("--towns", default="town01,town02")
     ap.add_argument("--set", dest="sets", action="append", default=[], help="extra generate --set values")
     ap.add_argument("--steering", default="vehicle", help="sim eval --steering modes, comma-separated")
+    ap.add_argument("--epochs", type=int, default=15, help="training epochs (patience: all of them)")
     ap.add_argument("--results", type=Path, default=ROOT / "docs" / "results",
                     help="folder of WORK's dashcam.json (scripts/dashcam_results.py --results); the outputs go there")
     a = ap.parse_args()
@@ -66,8 +68,8 @@ def main() -> None:
     for seed in out["seeds"]:
         model = work / f"closed_loop-seed{seed}.pt"
         partial = model.with_name(model.stem + ".training.pt")     # the trainer saves its best so far as it goes:
-        train = CLI + ["train", str(ds), "--out", str(partial), "--profile", "fast", "--epochs", "15",
-                       "--patience", "15", "--seed", str(seed), "--quiet"]
+        train = CLI + ["train", str(ds), "--out", str(partial), "--profile", "fast", "--epochs", str(a.epochs),
+                       "--patience", str(a.epochs), "--seed", str(seed), "--quiet"]
         cmds["train"] = " ".join(["cloudaug"] + train[3:]).replace(str(partial), str(model))
         if not model.exists():
             run(train)
@@ -114,7 +116,7 @@ def main() -> None:
     (res / "dashcam_closed_loop.md").write_text(f"""# Dash-cam closed loop (issue 16)
 
 Made by `OMP_NUM_THREADS=1 python scripts/dashcam_closed_loop.py --work {work} --seeds {a.seeds} --towns {a.towns}
---steering {a.steering}{"".join(f" --set {s}" for s in a.sets)}{res_arg}`, which ran:
+--steering {a.steering} --epochs {a.epochs}{"".join(f" --set {s}" for s in a.sets)}{res_arg}`, which ran:
 
     {cmds['generate']}
     {cmds['train']}        # one per seed
