@@ -475,7 +475,7 @@ def _sfm_with_remedies(sequence, cfg: PosesConfig, root: Path, seed: int, progre
     `remedy_plans`, each in its own cache folder. Returns ((keys, flow, stopped, clock),
     refine, model, remedy name or None); raises when every attempt is flagged, unless poses.accept_flagged."""
     from cloudaug.poses import windows   # a long drive: overlapping windows joined by Sim(3)
-    from cloudaug.poses.selfcal import _intrinsics_known
+    from cloudaug.poses.selfcal import has_calibration
 
     def sfm(c, where, kf, r):
         if windows.use_windows(c, len(kf[0])):
@@ -484,7 +484,7 @@ def _sfm_with_remedies(sequence, cfg: PosesConfig, root: Path, seed: int, progre
 
     refine = _refine_intrinsics(sequence, cfg)
     kf = _keyframes(sequence, cfg, timings, progress)
-    guessed = refine and not (getattr(sequence, "intrinsics_known", False) or _intrinsics_known(sequence))
+    guessed = refine and not (getattr(sequence, "intrinsics_known", False) or has_calibration(sequence))
     failure = None
     try:
         model = sfm(cfg, root, kf, refine)

@@ -126,7 +126,8 @@ def compare_with_gt(sequence, est: Lens) -> dict:
 
 # ---------------------------------------------------------------------------- estimate
 
-def _intrinsics_known(sequence) -> bool:
+def has_calibration(sequence) -> bool:
+    """The frames come with their intrinsics: an intrinsics.json beside them or a calibration file."""
     src = Path(getattr(sequence, "source", ""))
     root = src if src.is_dir() else src.parent
     lens = getattr(sequence, "lens", None)      # io.frames: a calibration file's lens; --fov has no source
@@ -291,7 +292,7 @@ def apply_lens(sequence, lens: Lens) -> Camera:
 
 def self_calibrate(sequence, cfg, work: Path, progress: bool = True, seed: int = 0) -> dict:
     """Estimate the lens (unless the intrinsics are known), undistort the sequence, report."""
-    if _intrinsics_known(sequence):
+    if has_calibration(sequence):
         return {"skipped": "the intrinsics are known (intrinsics.json or a calibration file)"}
     lens, info = estimate_lens(sequence, cfg, Path(work), progress, seed)
     cam = apply_lens(sequence, lens)
