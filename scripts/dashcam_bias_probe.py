@@ -3,15 +3,18 @@
 in bends? (issue 16: which way the closed-loop failures lean)
 
     python scripts/dashcam_bias_probe.py MODEL.pt --work /tmp/dashcam [--route loop_cw] [--every 3]
+        [--depth selfsup|gt]
 
 The expert (pure pursuit on the lane centre) drives ROUTE of town01 with the dash-cam's
 dynamics; every EVERY-th frame the model, run as `sim eval --camera dashcam --depth selfsup`
 runs it, predicts Δx from the dash-cam frame. The truth is the labels' Δx with the lane
 centre as the reference: the point of the lane centre's camera path `lookahead_m` of path
 ahead, in the camera's frame. Prints JSON: per kind of stretch (true Δx below -0.3 m: a
-left bend, above 0.3 m: a right bend, else straight) the frames, the mean true and
-predicted Δx, the mean error (predicted - true; < 0: leans left) and the slope of
-predicted on true Δx (1: right scale; below 1 a car steered by the right gain under-steers).
+left bend, above 0.3 m: a right bend, else straight; straights again split by whether the
+car is in a junction area or not) the frames, the mean true and predicted Δx, the mean
+error (predicted - true; < 0: leans left) and the slope of predicted on true Δx (1: right
+scale; below 1 a car steered by the right gain under-steers). `--depth gt` hands the model
+the simulator's depth instead of its self-supervised network's.
 `training_drive`: the same stretches over the model's own dataset, from its labels (per base
 frame the median of dx + offset over the samples with no yaw: the reference's own Δx).
 `--dataset-only` prints that alone.
@@ -53,6 +56,7 @@ def main() -> None:
     ap.add_argument("--work", type=Path, required=True, help="scripts/dashcam_results.py's work folder")
     ap.add_argument("--route", default="loop_cw")
     ap.add_argument("--every", type=int, default=3, help="predict on every N-th frame")
+    ap.add_argument("--depth", choices=("selfsup", "gt"), default="selfsup", help="depth the model sees")
     ap.add_argument("--dataset-only", action="store_true", help="only the training drive's stretches")
     a = ap.parse_args()
     if a.dataset_only:
@@ -60,7 +64,7 @@ def main() -> None:
         return
     town = _town_choice("town01")
     depth_model = a.work / "dashcam.zarr.work" / "depth" / "depth_model.pt"
-    pol, kw = _dashcam_eval(town, _load_policy(str(a.model), "selfsup", str(depth_model)), str(a.model),
+    pol, kw = _dashcam_eval(town, _load_policy(str(a.model), a.depth, str(depth_model)), str(a.model),
                             "dashcam", a.work / "dashcam.yaml", None, None, 0)
     pol.inner.output = "dx"
     p, view, L = kw["params"], kw["view"], float(pol.inner.lookahead_m)
@@ -69,7 +73,7 @@ def main() -> None:
     frames = int(route.length / (p.speed * p.dt))
     view.reset(0, frames)
     pol.inner.reset()
-    true, pred, hint = [], [], None
+    true, pred, junction, hint = [], [], [], None
     for i in range(frames):
         if i % a.every == 0:
             T = veh.camera_pose()
@@ -79,12 +83,15 @@ def main() -> None:
             ahead = float(s[0]) + L                   # the lane centre's camera point L ahead
             xy = route.point_at(ahead) + p.cam_forward * np.array([np.cos(h := route.heading_at(ahead)), np.sin(h)])
             true.append(delta_x(T, np.array([xy[0], xy[1], p.cam_height])))
-            pred.append(float(pol(rgb, None, T)))
+            pred.append(float(pol(rgb, depth if a.depth == "gt" else None, T)))
+            junction.append(bool(town.in_junction(np.array([[veh.state.x, veh.state.y]]))[0]))
         veh.step(expert(veh.state))
-    t, q = np.array(true), np.array(pred)
-    out: dict = {"model": str(a.model), "route": a.route, "frames": len(t), "lookahead_m": L,
+    t, q, jn = np.array(true), np.array(pred), np.array(junction)
+    out: dict = {"model": str(a.model), "route": a.route, "depth": a.depth, "frames": len(t), "lookahead_m": L,
                  "training_drive": training_drive(a.model)}
-    for name, sel in STRETCHES:
+    straight = STRETCHES[1][1]
+    for name, sel in STRETCHES + (("straight, junction", lambda t: straight(t) & jn),
+                                  ("straight, no junction", lambda t: straight(t) & ~jn)):
         m = sel(t)
         if m.sum() < 3:
             continue
