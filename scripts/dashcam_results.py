@@ -40,7 +40,15 @@ KEYS = ("focal_err_pct", "line_rms_px", "registered_ratio", "ate_pct_of_path", "
         "ratio_on_lane")
 
 
-def run(cmd: list[str]) -> tuple[float, str | None]:
+def run(cmd: list[str]) -> float:
+    """Seconds of a command that must succeed; its output streams (progress bars)."""
+    print("+", " ".join(cmd), flush=True)
+    t = time.perf_counter()
+    subprocess.run(cmd, check=True)
+    return time.perf_counter() - t
+
+
+def run_or_error(cmd: list[str]) -> tuple[float, str | None]:
     """(seconds, None) or, when the command fails, (seconds, its last error line): an
     ablation row whose generate stops (say, on poses its checks flag) reports why."""
     print("+", " ".join(cmd), flush=True)
@@ -150,7 +158,7 @@ def main() -> None:
     cmds["record"] = " ".join(["cloudaug"] + cmd[3:]) + f"   # dashcam.yaml: width: {w}, height: {h}"
     if not a.no_record:
         (work / "dashcam.yaml").write_text(f"width: {w}\nheight: {h}\n")
-        must(run(cmd))
+        run(cmd)
     ds = work / "dashcam.zarr"
     sets = ["poses.self_calibrate=true", "frames.mask=auto", "poses.keyframe_min_parallax_px=1",
             "depth.exposure_compensation=true", f"depth.steps={a.depth_steps}"]
@@ -161,7 +169,7 @@ def main() -> None:
     cmd = generate_cmd(ds, sets)
     env = " ".join(f"{k}={os.environ[k]}" for k in ("OMP_NUM_THREADS", "MKL_NUM_THREADS") if k in os.environ)
     cmds["generate"] = (env + " " if env else "") + " ".join(["cloudaug"] + cmd[3:])
-    seconds = None if a.no_generate else must(run(cmd))
+    seconds = None if a.no_generate else run(cmd)
     out = a.results
     out.mkdir(parents=True, exist_ok=True)
     old = json.loads((out / "dashcam.json").read_text()) if (out / "dashcam.json").is_file() else {}
@@ -196,7 +204,7 @@ def main() -> None:
             # reporting again: the generate time of the run that made the row
             was = old.get("ablation", {}).get(name, {})
             t, err = (was.get("generate_s"), was.get("stopped")) if var_ds.exists() or was.get("stopped") else \
-                run(var_cmd)
+                run_or_error(var_cmd)
             if err:                          # generate stopped: the row says why, no figures
                 f, vq = {k: None for k in KEYS}, {"poses": {}}
             else:
@@ -208,14 +216,6 @@ def main() -> None:
             print(name, json.dumps(f), flush=True)
             save(report, out)           # row by row: a stopped run keeps what it measured
     print(json.dumps(res, indent=2))
-
-
-def must(result: tuple[float, str | None]) -> float:
-    """The seconds of a command that has to succeed."""
-    t, err = result
-    if err:
-        sys.exit(err)
-    return t
 
 
 def same_recording(report: dict, details: dict) -> bool:
