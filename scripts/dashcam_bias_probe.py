@@ -4,6 +4,7 @@ in bends? (issue 16: which way the closed-loop failures lean)
 
     python scripts/dashcam_bias_probe.py MODEL.pt --work /tmp/dashcam [--route loop_cw] [--every 3]
         [--depth selfsup|gt]
+    python scripts/dashcam_bias_probe.py MODEL.pt --pinhole-depth-model DEPTH.pt ...   # a pinhole model
 
 The expert (pure pursuit on the lane centre) drives ROUTE of town01 with the dash-cam's
 dynamics; every EVERY-th frame the model, run as `sim eval --camera dashcam --depth selfsup`
@@ -29,7 +30,8 @@ import numpy as np
 
 from cloudaug.commands.sim import _dashcam_eval, _load_policy, _town_choice
 from cloudaug.labels import delta_x
-from cloudaug.sim.vehicle import PurePursuit, Vehicle
+from cloudaug.sim.render import DEFAULT_CAMERA, Renderer
+from cloudaug.sim.vehicle import PurePursuit, Vehicle, VehicleParams
 
 
 STRETCHES = (("left bend", lambda t: t < -0.3), ("straight", lambda t: np.abs(t) <= 0.3),
@@ -53,7 +55,10 @@ def training_drive(model: Path) -> dict:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("model", type=Path)
-    ap.add_argument("--work", type=Path, required=True, help="scripts/dashcam_results.py's work folder")
+    ap.add_argument("--work", type=Path, help="scripts/dashcam_results.py's work folder (the dash-cam's)")
+    ap.add_argument("--pinhole-depth-model", type=Path, default=None,
+                    help="instead of the dash-cam: the simulator's pinhole camera and this depth network "
+                         "(a model of `cloudaug experiment`, whose drives are pinhole)")
     ap.add_argument("--route", default="loop_cw")
     ap.add_argument("--every", type=int, default=3, help="predict on every N-th frame")
     ap.add_argument("--depth", choices=("selfsup", "gt"), default="selfsup", help="depth the model sees")
@@ -63,16 +68,24 @@ def main() -> None:
         print(json.dumps({"model": str(a.model), "training_drive": training_drive(a.model)}, indent=2))
         return
     town = _town_choice("town01")
-    depth_model = a.work / "dashcam.zarr.work" / "depth" / "depth_model.pt"
-    pol, kw = _dashcam_eval(town, _load_policy(str(a.model), a.depth, str(depth_model)), str(a.model),
-                            "dashcam", a.work / "dashcam.yaml", None, None, 0)
-    pol.inner.output = "dx"
-    p, view, L = kw["params"], kw["view"], float(pol.inner.lookahead_m)
+    if a.pinhole_depth_model:
+        pol = inner = _load_policy(str(a.model), a.depth, str(a.pinhole_depth_model))
+        p, view = VehicleParams(), Renderer(town, DEFAULT_CAMERA)
+    elif a.work:
+        depth_model = a.work / "dashcam.zarr.work" / "depth" / "depth_model.pt"
+        pol, kw = _dashcam_eval(town, _load_policy(str(a.model), a.depth, str(depth_model)), str(a.model),
+                                "dashcam", a.work / "dashcam.yaml", None, None, 0)
+        inner, p, view = pol.inner, kw["params"], kw["view"]
+    else:
+        ap.error("--work (dash-cam) or --pinhole-depth-model is needed")
+    inner.output = "dx"
+    L = float(inner.lookahead_m)
     route = town.route(a.route)
     veh, expert = Vehicle.on_route(route, 0.0, p), PurePursuit(route, p)
     frames = int(route.length / (p.speed * p.dt))
-    view.reset(0, frames)
-    pol.inner.reset()
+    if hasattr(view, "reset"):                       # the dash-cam's exposure track
+        view.reset(0, frames)
+    inner.reset()
     true, pred, junction, hint = [], [], [], None
     for i in range(frames):
         if i % a.every == 0:
