@@ -58,11 +58,15 @@ def depth_to_cloud(depth: np.ndarray, cam: Camera, max_depth: float | None = Non
 def frame_cloud(depth: np.ndarray, rgb: np.ndarray, cam: Camera, cfg: CloudsConfig,
                 static: np.ndarray | None = None) -> np.ndarray:
     """The paper's per-frame cloud: points on (dilated) RGB edges closer than max_depth;
-    none from `static` (H, W) bool pixels (a car's hood, cloudaug/io/hood.py)."""
+    none from `static` (H, W) bool pixels (a car's hood, cloudaug/io/hood.py), none higher
+    than cfg.ceiling_m above the camera (camera y points down)."""
     mask = edge_mask(rgb, cfg) if cfg.edge_filter else None
     if static is not None:
         mask = ~static if mask is None else mask & ~static
-    return depth_to_cloud(depth, cam, cfg.max_depth, mask)
+    pts = depth_to_cloud(depth, cam, cfg.max_depth, mask)
+    if cfg.ceiling_m is not None:
+        pts = pts[-pts[:, 1] <= cfg.ceiling_m]
+    return pts
 
 
 def resample_indices(m: int, n: int, rng: np.random.Generator) -> np.ndarray:

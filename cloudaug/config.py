@@ -111,6 +111,9 @@ class CloudsConfig:
     canny_high: int = ranged(150, ge=0)
     dilation: int = ranged(1, ge=0, le=64)   # edge dilation radius in pixels (kernel 2r+1)
     blur: int = ranged(3, ge=0, le=99)       # Gaussian blur kernel before Canny (odd; 0 = none)
+    # drop points higher than this above the camera centre (m, along the camera's -y; negative =
+    # below it): keeps the road, its markings and kerbs and cuts façades (docs/user_guide.md)
+    ceiling_m: float | None = ranged(None, ge=-50, le=50, since="0.2")
 
 
 @dataclass

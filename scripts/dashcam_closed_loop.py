@@ -4,6 +4,7 @@ frames → docs/results/dashcam_closed_loop.{md,json}, and `ratio_on_lane` in da
 
     python scripts/dashcam_closed_loop.py --work /tmp/dashcam [--seeds 0,1,2] [--towns town01,town02]
         [--set trajectories.yaw_deg=[-6,6]] [--steering dataset,vehicle] [--epochs 15] [--results DIR]
+        [--variant NAME] [--jobs 2]
 
 Needs WORK from `scripts/dashcam_results.py` (the recording WORK/rec, the dataset's work
 folder WORK/dashcam.zarr.work with its poses and self-supervised depth network). Then:
@@ -17,12 +18,18 @@ folder WORK/dashcam.zarr.work with its poses and self-supervised depth network).
    mode listed is a row; dashcam.json takes the last): `dataset` steers atan(α·Δx) with the
    dataset's α, `vehicle` atan(W·κ) for the simulated car, whose camera sits 1.25 m ahead of
    its rear axle.
+
+`--variant NAME` is an experiment beside the dataset's own figure: its dataset, models and
+evaluations are WORK/closed_loop-NAME*, its page dashcam_closed_loop-NAME.{md,json}, and
+dashcam.json keeps its ratio_on_lane. `--jobs N` runs N trainings or evaluations at once
+(each on one thread with OMP_NUM_THREADS=1).
 """
 from __future__ import annotations
 
 import argparse
 import json
 import subprocess
+from concurrent.futures import ThreadPoolExecutor
 import sys
 from pathlib import Path
 
@@ -38,6 +45,17 @@ def run(cmd: list[str], capture: bool = False) -> str:
     return res.stdout if capture else ""
 
 
+def run_all(jobs: list[tuple[list[str], Path | None]], workers: int) -> None:
+    """Run the commands, `workers` at a time; a command with a path writes its stdout there."""
+    def one(job: tuple[list[str], Path | None]) -> None:
+        cmd, to = job
+        text = run(cmd, capture=to is not None)
+        if to is not None:
+            to.write_text(text)
+    with ThreadPoolExecutor(max(1, workers)) as pool:
+        list(pool.map(one, jobs))          # list(): re-raises a failed command's error
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--work", type=Path, required=True)
@@ -48,6 +66,8 @@ def main() -> None:
     ap.add_argument("--epochs", type=int, default=15, help="training epochs (patience: all of them)")
     ap.add_argument("--results", type=Path, default=ROOT / "docs" / "results",
                     help="folder of WORK's dashcam.json (scripts/dashcam_results.py --results); the outputs go there")
+    ap.add_argument("--variant", default="", help="name of an experiment beside the dataset's own figure")
+    ap.add_argument("--jobs", type=int, default=1, help="trainings / evaluations run at once")
     a = ap.parse_args()
     work, rec, res = a.work, a.work / "rec", a.results
     details = json.loads((res / "dashcam.json").read_text())["details"]
@@ -55,7 +75,8 @@ def main() -> None:
         sys.exit(f"{res / 'dashcam.json'} describes the recording in {details['work']}, not {work}")
     old = details["commands"]["generate"]
     sets = [s.split(" ")[0] for s in old.split("--set ")[1:]] + a.sets
-    ds = work / "closed_loop.zarr"
+    tag = f"closed_loop-{a.variant}" if a.variant else "closed_loop"
+    ds = work / f"{tag}.zarr"
     gen = CLI + ["generate", str(rec / "drive.mp4"), "--out", str(ds), "--work", str(work / "dashcam.zarr.work"),
                  "--fov", "100", "--size", "640x360", "--overwrite", "--quiet"] + [x for s in sets for x in ("--set", s)]
     if not ds.exists():
@@ -64,17 +85,21 @@ def main() -> None:
     cmds = {"generate": " ".join(["cloudaug"] + gen[3:])}
     out: dict = {"dataset": str(ds), "sets": sets, "seeds": [int(s) for s in a.seeds.split(",")], "towns": {},
                  "steering": a.steering.split(",")}
-    models = []
+    models, trainings = [], []
     for seed in out["seeds"]:
-        model = work / f"closed_loop-seed{seed}.pt"
+        model = work / f"{tag}-seed{seed}.pt"
         partial = model.with_name(model.stem + ".training.pt")     # the trainer saves its best so far as it goes:
         train = CLI + ["train", str(ds), "--out", str(partial), "--profile", "fast", "--epochs", str(a.epochs),
                        "--patience", str(a.epochs), "--seed", str(seed), "--quiet"]
         cmds["train"] = " ".join(["cloudaug"] + train[3:]).replace(str(partial), str(model))
         if not model.exists():
-            run(train)
-            partial.replace(model)                                 # ... only a finished model takes the name
+            trainings.append((train, None))
         models.append(model)
+    run_all(trainings, a.jobs)
+    for model in models:
+        partial = model.with_name(model.stem + ".training.pt")
+        if not model.exists():
+            partial.replace(model)                                 # ... only a finished model takes the name
     from cloudaug.model.checkpoint import load_checkpoint
     out["models"] = {}
     for model in models:      # what training did (a model stopped early says so: "partial")
@@ -83,24 +108,37 @@ def main() -> None:
                                      "partial": bool(m.get("partial", False)),
                                      "val_mae_m": min((h["val_mae_m"] for h in m.get("history", [])), default=None)}
     from cloudaug.stats import bootstrap_summary
+
+    def eval_file(model: Path, town: str, steering: str) -> Path:
+        return model.with_suffix(f".{town}.json" if steering == "dataset" else f".{town}.{steering}.json")
+    evals = []
     for town in a.towns.split(","):
         for steering in out["steering"]:
-            per_seed = []
             for model in models:
-                f = model.with_suffix(f".{town}.json" if steering == "dataset" else f".{town}.{steering}.json")
                 ev = CLI + ["sim", "eval", str(model), "--town", town, "--camera", "dashcam", "--dashcam-config",
                             str(work / "dashcam.yaml"), "--depth", "selfsup", "--depth-model", str(depth_model),
                             "--steering", steering, "--json"]
                 cmds["eval"] = " ".join(["cloudaug"] + ev[3:])
-                if not f.exists():
-                    f.write_text(run(ev, capture=True))
-                per_seed.append([e["ratio_on_lane"] for e in json.loads(f.read_text())["episodes"]])
+                if not eval_file(model, town, steering).exists():
+                    evals.append((ev, eval_file(model, town, steering)))
+    run_all(evals, a.jobs)
+    for town in a.towns.split(","):
+        for steering in out["steering"]:
+            per_seed = [[e["ratio_on_lane"] for e in json.loads(eval_file(m, town, steering).read_text())["episodes"]]
+                        for m in models]
             out["towns"].setdefault(town, {})[steering] = bootstrap_summary(np.array(per_seed))
             x = out["towns"][town][steering]
             print(town, steering, x["mean"], x["ci95"], flush=True)
     out["commands"] = cmds
-    (res / "dashcam_closed_loop.json").write_text(json.dumps(out, indent=2) + "\n")
-    # dashcam.json's one figure: the mean over the towns' starts and seeds
+    page = f"dashcam_closed_loop-{a.variant}" if a.variant else "dashcam_closed_loop"
+    (res / f"{page}.json").write_text(json.dumps(out, indent=2) + "\n")
+    if not a.variant:
+        write_headline(res, out)
+    write_page(res / f"{page}.md", a, work, details, cmds, out)
+
+
+def write_headline(res: Path, out: dict) -> None:
+    """dashcam.json's one figure: the mean over the towns' starts and seeds (and dashcam.md again)."""
     dash = json.loads((res / "dashcam.json").read_text())
     last = out["steering"][-1]
     dash["ratio_on_lane"] = float(np.mean([x[last]["mean"] for x in out["towns"].values()]))
@@ -109,14 +147,18 @@ def main() -> None:
     (res / "dashcam.json").write_text(json.dumps(dash, indent=2, default=float) + "\n")
     from dashcam_results import write_md      # this script's folder is on sys.path
     write_md(dash, res)
-    res_arg = "" if res.resolve() == (ROOT / "docs" / "results").resolve() else f" --results {a.results}"
+
+
+def write_page(page: Path, a, work: Path, details: dict, cmds: dict, out: dict) -> None:
+    res_arg = "" if a.results.resolve() == (ROOT / "docs" / "results").resolve() else f" --results {a.results}"
+    extra = (f" --variant {a.variant}" if a.variant else "") + (f" --jobs {a.jobs}" if a.jobs > 1 else "")
     rows = "\n".join(f"| {t} | {m} | {x['mean']:.3f} [{x['ci95'][0]:.2f}, {x['ci95'][1]:.2f}] | "
                      + " ".join(f"{v:.2f}" for v in x["starts"]) + " | " + " ".join(f"{v:.3f}" for v in x["seeds"])
                      + " |" for t, by in out["towns"].items() for m, x in by.items())
-    (res / "dashcam_closed_loop.md").write_text(f"""# Dash-cam closed loop (issue 16)
+    page.write_text(f"""# Dash-cam closed loop (issue 16)
 
 Made by `OMP_NUM_THREADS=1 python scripts/dashcam_closed_loop.py --work {work} --seeds {a.seeds} --towns {a.towns}
---steering {a.steering} --epochs {a.epochs}{"".join(f" --set {s}" for s in a.sets)}{res_arg}`, which ran:
+--steering {a.steering} --epochs {a.epochs}{"".join(f" --set {s}" for s in a.sets)}{res_arg}{extra}`, which ran:
 
     {cmds['generate']}
     {cmds['train']}        # one per seed

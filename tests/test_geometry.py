@@ -115,3 +115,22 @@ def test_resample_exact_count_and_seeded():
     assert {tuple(p) for p in up} == {tuple(p) for p in pts}  # all points kept
     z, n0 = resample(np.zeros((0, 3), np.float32), 8, np.random.default_rng(0))
     assert n0 == 0 and z.shape == (8, 3) and not z.any()
+
+
+def test_ceiling_drops_points_above_the_camera_and_no_others():
+    # a wall 10 m ahead, every pixel an edge: pixel row v sees height -(v - cy) / fy * 10 above the camera
+    cam = Camera.from_fov(640, 192, 90)
+    rgb = np.zeros((192, 640, 3), np.uint8)
+    rgb[:, ::2] = 255
+    depth = np.full((192, 640), 10.0, np.float32)
+    cfg = CloudsConfig(dilation=1, blur=0)
+    full = frame_cloud(depth, rgb, cam, cfg)
+    for ceiling in (0.5, -1.2):
+        cut = frame_cloud(depth, rgb, cam, CloudsConfig(dilation=1, blur=0, ceiling_m=ceiling))
+        v = np.arange(192)
+        kept_rows = v[-(v - cam.cy) / cam.fy * 10.0 <= ceiling + 1e-4]
+        assert len(cut) == (edge_mask(rgb, cfg)[kept_rows]).sum()
+        assert cut[:, 1].min() >= -ceiling - 1e-4
+        # what stays is exactly the full cloud's points at or below the ceiling
+        np.testing.assert_array_equal(cut, full[-full[:, 1] <= ceiling])
+        assert 0 < len(cut) < len(full)
