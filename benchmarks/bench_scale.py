@@ -7,7 +7,10 @@ clouds, synthesis and writing only); `--analytic` makes the drives from the anal
 scene of the tests, which needs no simulator.
 Run: .venv/bin/python benchmarks/bench_scale.py [--drives 4] [--frames 300] [--repeats 1]
      .venv/bin/python benchmarks/bench_scale.py --gt-poses --drives 3 --frames 60 --repeats 3
-Prints JSON.
+Prints JSON. `per_drive`: each drive's pose-estimation seconds under each executor (the
+tasks' balance and how much slower a task runs beside another); `local_cores_busy`: the
+local run's CPU seconds per wall second (above 1: its own OpenCV / BLAS threads already use
+part of the second core, which bounds what two workers can gain).
 
 `--long-drive N --window W` measures instead one N-frame simulator drive with pycolmap
 poses in SfM windows of W keyframes (poses.window_frames; depth from gt/), local vs Ray:
@@ -21,6 +24,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import resource
 import shutil
 import statistics
 import tempfile
@@ -53,6 +57,16 @@ def identical(a: Path, b: Path) -> bool:
     same = all(np.array_equal(ra[n], rb[n]) for n in names)
     same &= np.array_equal(ra.points_batch(np.arange(len(ra))), rb.points_batch(np.arange(len(rb))))
     return bool(same and ra.attrs["config_hash"] == rb.attrs["config_hash"])
+
+
+def per_drive_s(dataset: Path) -> list[dict]:
+    """Each drive's pose-estimation seconds, as its quality report gives them: the tasks'
+    balance (one drive per task) bounds what the workers can gain."""
+    out = []
+    for inp in open_dataset(dataset).attrs["inputs"]:
+        t = inp["quality"]["poses"].get("timings", {})
+        out.append({"name": inp["name"], "poses_s": round(float(t.get("total_s", 0.0)), 1)})
+    return out
 
 
 def ray_startup_s(workers: int) -> float:
@@ -116,14 +130,19 @@ def main() -> None:
         startup = ray_startup_s(2)
         times: dict[str, list[float]] = {"local": [], "ray": []}
         loads: dict[str, list] = {"local": [], "ray": []}
+        cores: list[float] = []
         for r in range(args.repeats):
             for ex in ("local", "ray"):
                 out = tmp / f"{ex}{r}.zarr"
                 l0 = os.getloadavg()[0]
+                c0 = resource.getrusage(resource.RUSAGE_SELF)
                 t0 = time.perf_counter()
                 generate(tmp / "fleet", out, cfg, work=tmp / f"{ex}{r}.work", progress=False, executor=ex,
                          workers=2, batch_frames=16)
                 times[ex].append(time.perf_counter() - t0)
+                c1 = resource.getrusage(resource.RUSAGE_SELF)
+                if ex == "local":   # cores the local run keeps busy on average (its own threads: OpenCV, BLAS)
+                    cores.append((c1.ru_utime - c0.ru_utime + c1.ru_stime - c0.ru_stime) / times[ex][-1])
                 loads[ex].append([round(l0, 2), round(os.getloadavg()[0], 2)])
         local, ray_ = statistics.median(times["local"]), statistics.median(times["ray"])
         print(json.dumps({
@@ -131,7 +150,9 @@ def main() -> None:
             "poses": "gt" if "poses.source" in poses else f"pycolmap ({args.sfm_threads} thread per task)",
             "local_s": round(local, 2), "ray_s": round(ray_, 2), "speedup": round(local / ray_, 3),
             "ray_startup_s": round(startup, 1), "load_1min_before_after": loads,
+            "local_cores_busy": round(statistics.median(cores), 2),
             "identical": identical(tmp / "local0.zarr", tmp / "ray0.zarr"),
+            "per_drive": {ex: per_drive_s(tmp / f"{ex}0.zarr") for ex in ("local", "ray")},
             "runs": {k: [round(t, 2) for t in v] for k, v in times.items()},
             "source": "analytic" if args.analytic else "simulator",
         }, indent=2))
