@@ -209,6 +209,19 @@ def test_expert_and_straight_closed_loop(name):
     assert all(not e["collision"] for e in ex["episodes"])
     assert st["ratio_on_lane"] < 0.6
     assert any(e["collision"] for e in st["episodes"])
+    # where an episode first leaves its lane: never for the expert; going straight, in a bend
+    # (a straight lane keeps a straight car), and no later than just past the bend its start
+    # lies EVAL_LEAD_M before (the first starts are one per bend, in order)
+    assert all(e["first_off_frame"] is None and e["first_off_s"] is None for e in ex["episodes"])
+    r = t.routes["loop_cw"]
+    L = r.length
+    for e, (b0, b1) in zip(st["episodes"], ((b[0], b[1]) for b in r.bends)):
+        s_off = e["first_off_s"]
+        assert e["first_off_frame"] is not None and e["on_lane_frames"] >= e["first_off_frame"]
+        if e["collision"]:
+            assert e["first_off_frame"] <= e["collision_frame"]
+        assert any((s_off - c0) % L <= (c1 - c0) % L + 5.0 for c0, c1, *_ in r.bends), s_off
+        assert (s_off - e["start_s"]) % L <= (b0 - e["start_s"]) % L + 15.0, (s_off, b0)
 
 
 def test_eval_starts_unseen_by_default_recording(town01):

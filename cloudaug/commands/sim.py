@@ -202,11 +202,12 @@ def eval_cmd(policy, town, episodes, frames, noise, seed, depth, depth_model, as
         click.echo(json.dumps(out, indent=2))
         return
     click.echo(f"{t.name}  policy={policy}  frames={frames}  noise={noise}  seed={seed}")
-    click.echo(f"{'ep':>3} {'route':<9} {'start_m':>8} {'on_lane':>8} {'ratio':>6}  collision")
+    click.echo(f"{'ep':>3} {'route':<9} {'start_m':>8} {'on_lane':>8} {'ratio':>6} {'left_at_m':>9}  collision")
     for e in res["episodes"]:
         col = f"frame {e['collision_frame']}" if e["collision"] else "-"
+        off = "-" if e["first_off_s"] is None else f"{e['first_off_s']:.1f}"
         click.echo(f"{e['episode']:>3} {e['route']:<9} {e['start_s']:>8.1f} {e['on_lane_frames']:>8d} "
-                   f"{e['ratio_on_lane']:>6.3f}  {col}")
+                   f"{e['ratio_on_lane']:>6.3f} {off:>9}  {col}")
     click.echo(f"ratio on lane: {res['ratio_on_lane']:.4f}")
     if plot:
         click.echo(f"plot: {plot}")

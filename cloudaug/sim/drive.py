@@ -229,7 +229,8 @@ def evaluate(policy: str | Policy, town: str | Town = "town01", episodes: int | 
     legal direction, so taking the other branch at a junction counts) and that are not
     stopped by a collision (a collision ends the episode; the remaining frames count as off
     lane). Each episode also reports `route_lane_frames`, the frames inside the scripted
-    route's own lane (the stricter rule that penalises the other branch).
+    route's own lane (the stricter rule that penalises the other branch), and where it first
+    left its lane or collided (`first_off_frame`, `first_off_s`: arc length on the route).
     traffic = N > 0: N moving vehicles per episode (cloudaug/sim/traffic.py, seeded by
     (seed, episode)); touching one (footprint overlap) is a collision like any other.
     Returns {"ratio_on_lane": mean over episodes, "episodes": [...]}.
@@ -278,6 +279,7 @@ def evaluate(policy: str | Policy, town: str | Town = "town01", episodes: int | 
             traf = tr.Traffic(t, int(traffic), [seed, e], st.route, st.s, p)
         hint = None
         on, on_route, collided_at, path = 0, 0, None, [(veh.state.x, veh.state.y)]
+        first_off: tuple[int, float] | None = None     # (frame, route arc length) where it first left its lane
         for i in range(int(frames)):
             if expert is not None:
                 cmd = expert(veh.state)
@@ -301,15 +303,23 @@ def evaluate(policy: str | Policy, town: str | Town = "town01", episodes: int | 
                 hit = traf.collides(veh.state)
             if hit or t.collides(fp):
                 collided_at = i
+                if first_off is None:
+                    first_off = (i, float(r.project(np.array([[veh.state.x, veh.state.y]]), hint)[1][0]))
                 break
-            seg, _, _ = r.project(np.array([[veh.state.x, veh.state.y]]), hint)
+            seg, s_route, _ = r.project(np.array([[veh.state.x, veh.state.y]]), hint)
             hint = int(seg[0])
-            on += t.on_lane(fp, veh.state.yaw)
+            legal = t.on_lane(fp, veh.state.yaw)
+            on += legal
+            if not legal and first_off is None:
+                first_off = (i, float(s_route[0]))
             on_route += t.in_lane(r, fp, hint)
         ep = {"episode": e, "route": st.route, "start_s": round(st.s, 3), "bend": st.bend,
               "frames": int(frames), "on_lane_frames": int(on), "ratio_on_lane": on / int(frames),
               "route_lane_frames": int(on_route),
-              "collision": collided_at is not None, "collision_frame": collided_at}
+              "collision": collided_at is not None, "collision_frame": collided_at,
+              # where the first frame off lane (or the collision) was: frame and arc length on the route
+              "first_off_frame": None if first_off is None else first_off[0],
+              "first_off_s": None if first_off is None else round(first_off[1], 2)}
         if traf is not None:
             ep["collision_vehicle"] = int(hit) or None
         if keep_paths:
