@@ -301,13 +301,12 @@ def evaluate(policy: str | Policy, town: str | Town = "town01", episodes: int | 
             fp = veh.footprint()
             if traf is not None:
                 hit = traf.collides(veh.state)
-            if hit or t.collides(fp):
-                collided_at = i
-                if first_off is None:
-                    first_off = (i, float(r.project(np.array([[veh.state.x, veh.state.y]]), hint)[1][0]))
-                break
             seg, s_route, _ = r.project(np.array([[veh.state.x, veh.state.y]]), hint)
             hint = int(seg[0])
+            if hit or t.collides(fp):
+                collided_at = i
+                first_off = first_off or (i, float(s_route[0]))
+                break
             legal = t.on_lane(fp, veh.state.yaw)
             on += legal
             if not legal and first_off is None:
