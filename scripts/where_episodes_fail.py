@@ -1,7 +1,8 @@
 #!/usr/bin/env python
 """Where closed-loop episodes first leave their lane: per `sim eval --json` file, each
-episode's `first_off_s` put next to what the route has there (a junction area, or the
-nearest bend start ahead or behind), and a count per place over all files.
+episode's `first_off_s` put next to what the route has there (the junction whose area it
+is in, else the bend it is in, else the straight and the next bend), and a count per place
+over all files.
 
     python scripts/where_episodes_fail.py EVAL.json [EVAL.json ...] [--town town01] [--json OUT]
 

@@ -118,7 +118,7 @@ def test_resample_exact_count_and_seeded():
 
 
 def test_ceiling_drops_points_above_the_camera_and_no_others():
-    # a wall 10 m ahead, every pixel an edge: pixel row v sees height -(v - cy) / fy * 10 above the camera
+    # a wall 10 m ahead, striped so every row has edges: pixel row v sees height -(v - cy) / fy * 10 above the camera
     cam = Camera.from_fov(640, 192, 90)
     rgb = np.zeros((192, 640, 3), np.uint8)
     rgb[:, ::2] = 255
