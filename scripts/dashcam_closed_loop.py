@@ -4,7 +4,7 @@ frames → docs/results/dashcam_closed_loop.{md,json}, and `ratio_on_lane` in da
 
     python scripts/dashcam_closed_loop.py --work /tmp/dashcam [--seeds 0,1,2] [--towns town01,town02]
         [--set trajectories.yaw_deg=[-6,6]] [--steering dataset,vehicle] [--epochs 15] [--results DIR]
-        [--variant NAME] [--jobs 2]
+        [--variant NAME] [--train-arg=--side-cutout=0.5] [--jobs 2]
 
 Needs WORK from `scripts/dashcam_results.py` (the recording WORK/rec, the dataset's work
 folder WORK/dashcam.zarr.work with its poses and self-supervised depth network). Then:
@@ -21,8 +21,9 @@ folder WORK/dashcam.zarr.work with its poses and self-supervised depth network).
 
 `--variant NAME` is an experiment beside the dataset's own figure: its dataset, models and
 evaluations are WORK/closed_loop-NAME*, its page dashcam_closed_loop-NAME.{md,json}, and
-dashcam.json keeps its ratio_on_lane. `--jobs N` runs N trainings or evaluations at once
-(each on one thread with OMP_NUM_THREADS=1).
+dashcam.json keeps its ratio_on_lane; a variant with the `--set`s of that figure trains on its
+dataset WORK/closed_loop.zarr (`--train-arg` passes an option to `cloudaug train`). `--jobs N`
+runs N trainings or evaluations at once (each on one thread with OMP_NUM_THREADS=1).
 """
 from __future__ import annotations
 
@@ -62,6 +63,8 @@ def main() -> None:
     ap.add_argument("--seeds", default="0,1,2")
     ap.add_argument("--towns", default="town01,town02")
     ap.add_argument("--set", dest="sets", action="append", default=[], help="extra generate --set values")
+    ap.add_argument("--train-arg", dest="train_args", action="append", default=[],
+                    help="extra cloudaug train argument, e.g. --train-arg=--side-cutout=0.5")
     ap.add_argument("--steering", default="vehicle", help="sim eval --steering modes, comma-separated")
     ap.add_argument("--epochs", type=int, default=15, help="training epochs (patience: all of them)")
     ap.add_argument("--results", type=Path, default=ROOT / "docs" / "results",
@@ -76,7 +79,9 @@ def main() -> None:
     old = details["commands"]["generate"]
     sets = [s.split(" ")[0] for s in old.split("--set ")[1:]] + a.sets
     tag = f"closed_loop-{a.variant}" if a.variant else "closed_loop"
-    ds = work / f"{tag}.zarr"
+    base = res / "dashcam_closed_loop.json"       # a variant of training only reuses the figure's dataset
+    same_data = bool(a.variant) and base.exists() and json.loads(base.read_text())["sets"] == sets
+    ds = work / ("closed_loop.zarr" if same_data else f"{tag}.zarr")
     gen = CLI + ["generate", str(rec / "drive.mp4"), "--out", str(ds), "--work", str(work / "dashcam.zarr.work"),
                  "--fov", "100", "--size", "640x360", "--overwrite", "--quiet"] + [x for s in sets for x in ("--set", s)]
     if not ds.exists():
@@ -90,7 +95,7 @@ def main() -> None:
         model = work / f"{tag}-seed{seed}.pt"
         partial = model.with_name(model.stem + ".training.pt")     # the trainer saves its best so far as it goes:
         train = CLI + ["train", str(ds), "--out", str(partial), "--profile", "fast", "--epochs", str(a.epochs),
-                       "--patience", str(a.epochs), "--seed", str(seed), "--quiet"]
+                       "--patience", str(a.epochs), "--seed", str(seed), "--quiet"] + a.train_args
         cmds["train"] = " ".join(["cloudaug"] + train[3:]).replace(str(partial), str(model))
         if not model.exists():
             trainings.append((train, None))
@@ -151,7 +156,8 @@ def write_headline(res: Path, out: dict) -> None:
 
 def write_page(page: Path, a, work: Path, details: dict, cmds: dict, out: dict) -> None:
     res_arg = "" if a.results.resolve() == (ROOT / "docs" / "results").resolve() else f" --results {a.results}"
-    extra = (f" --variant {a.variant}" if a.variant else "") + (f" --jobs {a.jobs}" if a.jobs > 1 else "")
+    extra = ((f" --variant {a.variant}" if a.variant else "") + "".join(f" --train-arg={t}" for t in a.train_args)
+             + (f" --jobs {a.jobs}" if a.jobs > 1 else ""))
     rows = "\n".join(f"| {t} | {m} | {x['mean']:.3f} [{x['ci95'][0]:.2f}, {x['ci95'][1]:.2f}] | "
                      + " ".join(f"{v:.2f}" for v in x["starts"]) + " | " + " ".join(f"{v:.3f}" for v in x["seeds"])
                      + " |" for t, by in out["towns"].items() for m, x in by.items())

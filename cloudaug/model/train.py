@@ -49,6 +49,10 @@ class TrainConfig:
     # augmentations for the depth network's errors (labels come from the poses, so they stay):
     scale_jitter: float = 0.0   # each cloud scaled by a factor uniform in [1 - j, 1 + j] (global depth scale error)
     depth_noise: float = 0.0    # each point moved along its ray by a factor 1 + N(0, sigma) (per-pixel depth error)
+    # augmentation for roadsides that open (junction mouths, driveways, gaps between parked cars):
+    # with this probability a cloud loses every point beyond a lateral distance on one side within
+    # a band of depth (side_cutout); the lane, and so the label, stays
+    side_cutout: float = 0.0
     feature_transform_weight: float = 0.001
     # exponential moving average of the weights (and BatchNorm statistics) per optimiser
     # step; validation, the best epoch and the checkpoint use the average (0 = off). 0.998
@@ -73,6 +77,42 @@ def depth_error_augment(pts: torch.Tensor, scale_jitter: float, depth_noise: flo
     if depth_noise > 0:
         f = f * (1 + depth_noise * torch.randn(B, N, 1, generator=gen)).clamp(min=0.05)
     return pts * f
+
+
+# side_cutout's random region, as fractions of the clouds' max distance (so a 1:10 robot's
+# 2 m clouds lose a 0.4-1.2 m band as a car's 20 m clouds lose 4-12 m): the lateral distance
+# beyond which points go, the band's length along the view, and where it starts (0..1)
+CUTOUT_LATERAL = (0.05, 0.2)
+CUTOUT_LENGTH = (0.2, 0.6)
+
+
+def side_cutout(pts: torch.Tensor, prob: float, max_distance: float,
+                gen: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:
+    """(B, N, 3) camera-frame clouds (x right, z forward) where, with probability `prob` per
+    cloud, one side has opened: every point with side * x beyond a lateral distance and z in
+    a band [z0, z0 + length) is replaced by a copy of one of the cloud's other points, so N
+    stays and a max-pooling net sees exactly the cloud without them. A cloud that would keep
+    fewer than a quarter of its points is left whole. Returns (clouds, removed mask (B, N))."""
+    B, N, _ = pts.shape
+
+    def uniform(lo_hi: tuple[float, float]) -> torch.Tensor:
+        lo, hi = lo_hi
+        return (lo + (hi - lo) * torch.rand(B, 1, generator=gen)) * max_distance
+
+    apply = torch.rand(B, 1, generator=gen) < prob
+    side = torch.where(torch.rand(B, 1, generator=gen) < 0.5, -1.0, 1.0)
+    lateral, length, z0 = uniform(CUTOUT_LATERAL), uniform(CUTOUT_LENGTH), uniform((0.0, 1.0))
+    x, z = pts[..., 0], pts[..., 2]
+    drop = apply & (side * x > lateral) & (z >= z0) & (z < z0 + length)
+    keep_n = N - drop.sum(dim=1, keepdim=True)
+    drop &= keep_n >= max(1, N // 4)
+    keep_n = N - drop.sum(dim=1, keepdim=True)
+    # kept points first (in random order), then a random kept point for every removed one
+    order = torch.argsort(torch.rand(B, N, generator=gen) + 2.0 * drop, dim=1)
+    pick = (torch.rand(B, N, generator=gen) * keep_n).long().clamp(max=N - 1)
+    source = torch.gather(order, 1, pick)
+    copies = torch.gather(pts, 1, source[..., None].expand(B, N, 3))
+    return torch.where(drop[..., None], copies, pts), drop
 
 
 @dataclass
@@ -420,6 +460,8 @@ def train_pointnet(
                 pts = pts.clone()
                 pts[..., 0] *= sign[:, None]
                 dx = dx * sign
+            if tcfg.side_cutout > 0:
+                pts, _ = side_cutout(pts, tcfg.side_cutout, float(clouds_cfg.max_depth), aug_gen)
             if tcfg.scale_jitter > 0 or tcfg.depth_noise > 0:
                 pts = depth_error_augment(pts, tcfg.scale_jitter, tcfg.depth_noise, aug_gen)
             pts, dx = pts.to(device), dx.to(device)
