@@ -4,7 +4,7 @@ frames → docs/results/dashcam_closed_loop.{md,json}, and `ratio_on_lane` in da
 
     python scripts/dashcam_closed_loop.py --work /tmp/dashcam [--seeds 0,1,2] [--towns town01,town02]
         [--set trajectories.yaw_deg=[-6,6]] [--steering dataset,vehicle] [--epochs 15] [--results DIR]
-        [--variant NAME] [--train-arg=--side-cutout=0.5] [--jobs 2]
+        [--variant NAME] [--train-arg=--side-cutout=0.5] [--merge-with OTHER.zarr] [--jobs 2]
 
 Needs WORK from `scripts/dashcam_results.py` (the recording WORK/rec, the dataset's work
 folder WORK/dashcam.zarr.work with its poses and self-supervised depth network). Then:
@@ -24,6 +24,9 @@ evaluations are WORK/closed_loop-NAME*, its page dashcam_closed_loop-NAME.{md,js
 dashcam.json keeps its ratio_on_lane; a variant with the `--set`s of that figure trains on its
 dataset WORK/closed_loop.zarr (`--train-arg` passes an option to `cloudaug train`). `--jobs N`
 runs N trainings or evaluations at once (each on one thread with OMP_NUM_THREADS=1).
+`--merge-with OTHER.zarr` (with --variant) trains on that dataset merged with other drives'
+(`cloudaug merge`, WORK/closed_loop-NAME.merged.zarr); the evaluation keeps the recording's lens
+and hood (written beside it as closed_loop-NAME.lens.json / .hood.png).
 """
 from __future__ import annotations
 
@@ -65,6 +68,8 @@ def main() -> None:
     ap.add_argument("--set", dest="sets", action="append", default=[], help="extra generate --set values")
     ap.add_argument("--train-arg", dest="train_args", action="append", default=[],
                     help="extra cloudaug train argument, e.g. --train-arg=--side-cutout=0.5")
+    ap.add_argument("--merge-with", action="append", default=[], type=Path,
+                    help="with --variant: train on the dataset merged with this one (another drive's)")
     ap.add_argument("--steering", default="vehicle", help="sim eval --steering modes, comma-separated")
     ap.add_argument("--epochs", type=int, default=15, help="training epochs (patience: all of them)")
     ap.add_argument("--results", type=Path, default=ROOT / "docs" / "results",
@@ -88,6 +93,17 @@ def main() -> None:
         run(gen)
     depth_model = work / "dashcam.zarr.work" / "depth" / "depth_model.pt"
     cmds = {"generate": " ".join(["cloudaug"] + gen[3:])}
+    ev_lens: list[str] = []
+    if a.merge_with:
+        if not a.variant:
+            sys.exit("--merge-with needs --variant (the figure's own dataset stays as it is)")
+        merged = work / f"{tag}.merged.zarr"
+        merge = CLI + ["merge", str(ds), *map(str, a.merge_with), "--out", str(merged)]
+        cmds["merge"] = " ".join(["cloudaug"] + merge[3:])
+        if not merged.exists():
+            run(merge)
+        ev_lens = eval_camera_files(ds, work / tag)
+        ds = merged
     out: dict = {"dataset": str(ds), "sets": sets, "seeds": [int(s) for s in a.seeds.split(",")], "towns": {},
                  "steering": a.steering.split(",")}
     models, trainings = [], []
@@ -122,7 +138,7 @@ def main() -> None:
             for model in models:
                 ev = CLI + ["sim", "eval", str(model), "--town", town, "--camera", "dashcam", "--dashcam-config",
                             str(work / "dashcam.yaml"), "--depth", "selfsup", "--depth-model", str(depth_model),
-                            "--steering", steering, "--json"]
+                            "--steering", steering, "--json"] + ev_lens
                 cmds["eval"] = " ".join(["cloudaug"] + ev[3:])
                 if not eval_file(model, town, steering).exists():
                     evals.append((ev, eval_file(model, town, steering)))
@@ -142,6 +158,21 @@ def main() -> None:
     write_page(res / f"{page}.md", a, work, details, cmds, out)
 
 
+def eval_camera_files(ds: Path, stem: Path) -> list[str]:
+    """sim eval arguments that undistort with the lens and mask the hood of dataset `ds`
+    (the evaluated dash-cam's drive): a merged dataset's report holds one per drive."""
+    import cv2
+
+    from cloudaug.sim.dashcam import dataset_lens, dataset_static_mask
+    lens, hood = dataset_lens(ds), dataset_static_mask(ds)
+    if lens is None or hood is None:
+        sys.exit(f"{ds}: its quality report holds no lens or static mask")
+    lens_file, hood_file = stem.with_suffix(".lens.json"), stem.with_suffix(".hood.png")
+    lens_file.write_text(json.dumps(lens.to_dict(), indent=2) + "\n")
+    cv2.imwrite(str(hood_file), hood.astype(np.uint8) * 255)
+    return ["--lens", str(lens_file), "--hood-mask", str(hood_file)]
+
+
 def write_headline(res: Path, out: dict) -> None:
     """dashcam.json's one figure: the mean over the towns' starts and seeds (and dashcam.md again)."""
     dash = json.loads((res / "dashcam.json").read_text())
@@ -157,16 +188,18 @@ def write_headline(res: Path, out: dict) -> None:
 def write_page(page: Path, a, work: Path, details: dict, cmds: dict, out: dict) -> None:
     res_arg = "" if a.results.resolve() == (ROOT / "docs" / "results").resolve() else f" --results {a.results}"
     extra = ((f" --variant {a.variant}" if a.variant else "") + "".join(f" --train-arg={t}" for t in a.train_args)
+             + "".join(f" --merge-with {m}" for m in a.merge_with)
              + (f" --jobs {a.jobs}" if a.jobs > 1 else ""))
     rows = "\n".join(f"| {t} | {m} | {x['mean']:.3f} [{x['ci95'][0]:.2f}, {x['ci95'][1]:.2f}] | "
                      + " ".join(f"{v:.2f}" for v in x["starts"]) + " | " + " ".join(f"{v:.3f}" for v in x["seeds"])
                      + " |" for t, by in out["towns"].items() for m, x in by.items())
+    merge_line = "\n    " + cmds["merge"] if "merge" in cmds else ""
     page.write_text(f"""# Dash-cam closed loop (issue 16)
 
 Made by `OMP_NUM_THREADS=1 python scripts/dashcam_closed_loop.py --work {work} --seeds {a.seeds} --towns {a.towns}
 --steering {a.steering} --epochs {a.epochs}{"".join(f" --set {s}" for s in a.sets)}{res_arg}{extra}`, which ran:
 
-    {cmds['generate']}
+    {cmds['generate']}{merge_line}
     {cmds['train']}        # one per seed
     {cmds['eval']}         # per model, town and steering
 
