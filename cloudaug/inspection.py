@@ -273,7 +273,8 @@ def validate(path, checksums: bool = True) -> list[str]:
                 sha[name] = h.hexdigest()
                 if checksums and isinstance(ck, dict) and ck.get("sha256") != sha[name]:
                     problems.append(f"{name}: sha256 mismatch (whole array)")
-        problems += _split_problems(data_ok)
+        split_by = ((a.get("config") or {}).get("output") or {}).get("split_by", "frames")
+        problems += _split_problems(data_ok, split_by)
         held = present(names)
         if checksums and all(s.name in sha for s in held) and "content_hash" in a:
             arrays = {s.name: {"dtype": s.dtype, "shape": list(shapes[s.name]), "sha256": sha[s.name]}
@@ -312,7 +313,10 @@ def _count_problems(counts: dict, dims) -> list[str]:
             for k, v in want.items() if counts.get(k) != v]
 
 
-def _split_problems(d: dict) -> list[str]:
+def _split_problems(d: dict, split_by: str = "frames") -> list[str]:
+    """Splits hold each sample once and never share a base frame (a frame's clouds in two
+    splits would leak); by frames (the default) each is one contiguous frame range per
+    sequence, by blocks (output.split_by) several blocks of frames."""
     out: list[str] = []
     if not all(f"splits/{s}" in d for s in SPLIT_NAMES):
         return out
@@ -323,21 +327,31 @@ def _split_problems(d: dict) -> list[str]:
                 out.append(f"splits/{s}: sample {i} is also in splits/{owner[i]}")
                 return out
             owner[i] = s
-    if "samples/frame" in d and "samples/sequence" in d:
-        fr, sq = d["samples/frame"], d["samples/sequence"]
-        ranges: dict[int, list[tuple[int, int, str]]] = {}
-        for s in SPLIT_NAMES:
-            idx = d[f"splits/{s}"]
-            idx = idx[(idx >= 0) & (idx < len(fr))]
-            for q in np.unique(sq[idx]):
-                f = fr[idx][sq[idx] == q]
-                ranges.setdefault(int(q), []).append((int(f.min()), int(f.max()), s))
-        for q, rs in ranges.items():
-            rs.sort()
-            for (a0, a1, s0), (b0, b1, s1) in zip(rs, rs[1:]):
-                if b0 <= a1:
-                    out.append(f"splits/{s1}: frames {b0}-{b1} of sequence {q} overlap splits/{s0} "
-                               f"frames {a0}-{a1} (splits must be contiguous frame ranges)")
+    if "samples/frame" not in d or "samples/sequence" not in d:
+        return out
+    fr, sq = d["samples/frame"], d["samples/sequence"]
+    idx = {s: d[f"splits/{s}"][(d[f"splits/{s}"] >= 0) & (d[f"splits/{s}"] < len(fr))] for s in SPLIT_NAMES}
+    if split_by == "blocks":
+        for i, s0 in enumerate(SPLIT_NAMES):
+            for s1 in SPLIT_NAMES[i + 1:]:
+                key0, key1 = (sq[idx[s]].astype(np.int64) * (1 << 32) + fr[idx[s]] for s in (s0, s1))
+                shared = np.intersect1d(key0, key1)
+                if len(shared):
+                    q, f = divmod(int(shared[0]), 1 << 32)
+                    out.append(f"splits/{s1}: frame {f} of sequence {q} is also in splits/{s0} "
+                               f"({len(shared)} frames shared)")
+        return out
+    ranges: dict[int, list[tuple[int, int, str]]] = {}
+    for s in SPLIT_NAMES:
+        for q in np.unique(sq[idx[s]]):
+            f = fr[idx[s]][sq[idx[s]] == q]
+            ranges.setdefault(int(q), []).append((int(f.min()), int(f.max()), s))
+    for q, rs in ranges.items():
+        rs.sort()
+        for (a0, a1, s0), (b0, b1, s1) in zip(rs, rs[1:]):
+            if b0 <= a1:
+                out.append(f"splits/{s1}: frames {b0}-{b1} of sequence {q} overlap splits/{s0} "
+                           f"frames {a0}-{a1} (splits must be contiguous frame ranges)")
     return out
 
 

@@ -56,3 +56,5 @@ def test_generate_with_block_splits(tmp_path):
         assert all(len(h) >= 2 for h in held)               # several blocks each ...
         assert min(h.min() for h in held) < frame.max() // 10  # ... from the first half of the drive on
         assert r.meta.config["output"]["split_by"] == "blocks"
+    from cloudaug.inspection import validate
+    assert validate(out) == []                              # interleaved blocks are valid splits

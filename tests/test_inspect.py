@@ -138,6 +138,21 @@ def test_overlapping_splits_fail(tmp_path, content):
     assert any("is also in splits/train" in x for x in problems), problems
 
 
+def test_block_splits_must_not_share_a_frame(tmp_path, content):
+    import copy
+    attrs = copy.deepcopy(content.attrs)
+    attrs["config"]["output"]["split_by"] = "blocks"
+    arrays = dict(content.arrays)
+    frame = arrays["samples/frame"]
+    val = arrays["splits/val"]
+    moved = val[frame[val] == frame[val[0]]][:1]          # one cloud of a val frame goes to train
+    arrays["splits/val"] = np.setdiff1d(val, moved)
+    arrays["splits/train"] = np.sort(np.concatenate([arrays["splits/train"], moved]))
+    problems = validate(write_dataset(tmp_path / "b.zarr", DatasetContent(arrays, attrs)))
+    assert any(f"frame {frame[moved[0]]} of sequence" in x and "is also in splits/train" in x
+               for x in problems), problems
+
+
 def test_tampered_metadata_changes_content_hash(tmp_path, content):
     p = _write(tmp_path, content, "zarr")
     meta = json.loads((p / "zarr.json").read_text())
