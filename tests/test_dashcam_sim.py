@@ -350,6 +350,21 @@ def test_closed_loop_policy_sees_undistorted_frames_without_hood_depth(town):
     assert abs(np.log(rgb[top].mean() / ref[top].mean()) - np.log(expo[0]) / 2.2) < 0.15
 
 
+def test_a_policy_without_a_camera_gets_the_lens_pinhole(town):
+    from cloudaug.io.calibration import undistorter
+    from cloudaug.sim import evaluate
+    from cloudaug.sim.dashcam import DashcamPolicy, DashcamView
+    cfg = DashcamConfig(width=320, height=180)
+    view = DashcamView(town, cfg, seed=3)
+    inner = _Recorder(None)                           # a checkpoint of merged drives stores no camera
+    pol = DashcamPolicy(inner, view.cameras.lens, view.cameras.pinhole, view.mask)
+    evaluate(pol, town=town, episodes=1, frames=2, params=cfg.vehicle(), view=view)
+    want, _ = undistorter(view.cameras.lens)
+    assert inner.camera is not None and np.allclose(inner.camera.K, want.K)
+    rgb, depth, _ = inner.calls[0]
+    assert rgb.shape == (want.height, want.width, 3) and depth.shape == (want.height, want.width)
+
+
 def test_eval_cli_with_the_dashcam(tmp_path):
     from click.testing import CliRunner
     from cloudaug.cli import main

@@ -500,6 +500,10 @@ class DashcamPolicy:
                 self.hood.astype(np.uint8), (W, H), interpolation=cv2.INTER_NEAREST) > 0
             blank |= self.und.mask(hood)
         self.blank = blank
+        if hasattr(self.inner, "camera") and self.inner.camera is None:
+            # a model of merged drives (cameras per drive, none in its checkpoint): the frames
+            # it gets are in the lens's pinhole
+            self.inner.camera = self.cam
         inner_cam = getattr(self.inner, "camera", None)
         self.out_size = (inner_cam.width, inner_cam.height) if inner_cam is not None else (W, H)
         if hasattr(self.inner, "static"):   # a Steerer: no cloud point there, whatever depth it uses
