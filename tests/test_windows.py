@@ -224,6 +224,7 @@ def test_run_windowed_sfm_joins_window_models_and_names_a_failed_window(monkeypa
     assert {c[0] for c in calls} == {"000000-000059", "000045-000104", "000090-000149"}
     m = trajectory_metrics(np.stack([out["poses"][i] for i in range(150)]), T)
     assert m["ate_pct_of_path"] < 0.05 and len(out["points"]) == 180
+    np.testing.assert_array_equal(np.unique(out["point_spans"], axis=0), [[0, 59], [45, 104], [90, 149]])
     w = out["windows"]
     assert w["count"] == 3 and len(w["joins"]) == 2 and [x["frames"] for x in w["windows"]] == [[0, 59], [45, 104],
                                                                                                   [90, 149]]
@@ -288,3 +289,56 @@ def test_window_tasks_run_on_ray_from_inside_a_ray_task():
     assert current_executor().name == "local"               # closed: back to this process
     for d, (name, pid, wins) in zip([1, 2], out):
         assert name == "ray" and [w for w, _ in wins] == [d * 100, d * 100 + 1, d * 100 + 2]
+
+
+def two_laps_in_windows(lap_shift_z: float, scale_last: float = 1.0):
+    """A 60 m circle driven twice (400 frames, 4 windows of 100), the camera 1.5 m above
+    its road; each window's cameras and road points shifted up by `lap_shift_z` per lap
+    (the drift between two passes of one place), the last window's scaled by `scale_last`
+    about its first camera. Returns (T, points, point_spans)."""
+    F, R_m = 400, 30.0
+    a = np.arange(F) * (4 * np.pi / F)
+    T = np.tile(np.eye(4), (F, 1, 1))
+    rng = np.random.default_rng(3)
+    pts, spans = [], []
+    for i in range(F):
+        f = np.array([-np.sin(a[i]), np.cos(a[i]), 0.0])
+        d = np.array([0.0, 0.0, -1.0])
+        T[i, :3, :3] = np.stack([np.cross(d, f), d, f], 1)
+        T[i, :3, 3] = [R_m * np.cos(a[i]), R_m * np.sin(a[i]), 1.5 + lap_shift_z * (i // 200)]
+    for lo in range(0, F, 100):
+        P = []
+        for i in range(lo, lo + 100, 2):     # the road 3-15 m ahead, 1.2 m to either side
+            u, v = rng.uniform(3, 15, 20), rng.uniform(-1.2, 1.2, 20)
+            q = T[i, :3, 3] + u[:, None] * T[i, :3, 2] + v[:, None] * T[i, :3, 0]
+            q[:, 2] = T[i, 2, 3] - 1.5
+            P.append(q)
+        P = np.concatenate(P)
+        if lo == F - 100 and scale_last != 1.0:
+            c0 = T[lo, :3, 3].copy()
+            P = c0 + scale_last * (P - c0)
+            T[lo:, :3, 3] = c0 + scale_last * (T[lo:, :3, 3] - c0)
+        pts.append(P)
+        spans.append(np.tile([lo, lo + 99], (len(P), 1)))
+    return T, np.concatenate(pts), np.concatenate(spans)
+
+
+def test_scale_drift_of_a_drive_that_passes_twice_uses_each_pass_own_points():
+    """Two laps 0.8 m apart in height (each lap consistent in itself): with every point,
+    the road under a camera mixes both passes and the check cries drift; with each
+    window's own points it reads one height. A window at 1.5x scale is still found."""
+    from cloudaug.poses.scale import camera_heights, scale_drift, scale_from_camera_height
+    T, P, spans = two_laps_in_windows(0.8)
+    assert scale_drift(T, P) > 0.25                                # the false alarm of a 3,000-frame tour
+    assert scale_drift(T, P, point_spans=spans) < 0.05
+    np.testing.assert_allclose(camera_heights(T, P, num_cameras=8, point_spans=spans), 1.5, atol=0.05)
+    T2 = T.copy()
+    T2[:, :3, 3] *= 2.0                                           # the model at twice the metric scale
+    s, _ = scale_from_camera_height(T2, P * 2.0, 1.5, point_spans=spans)
+    assert s == pytest.approx(0.5, rel=0.03)
+    T, P, spans = two_laps_in_windows(0.8, scale_last=1.5)
+    assert scale_drift(T, P, point_spans=spans) > 0.25
+    # the cameras given by frame number: the last window's cameras alone read 1.5 x 1.5 m
+    last = np.arange(300, 400)
+    np.testing.assert_allclose(camera_heights(T[last], P, num_cameras=5, point_spans=spans, cam_frames=last),
+                               2.25, atol=0.08)

@@ -57,6 +57,7 @@ class PoseResult:
     keyframes: np.ndarray | None = None  # frame indices that went through SfM
     interpolated: np.ndarray | None = None  # (F,) bool: pose interpolated, not estimated
     stationary: np.ndarray | None = None    # (F,) bool: frames of a stop after its first (the stop's pose)
+    point_spans: np.ndarray | None = None   # (M, 2) first and last frame of the window that made each point
 
 
 # ----------------------------------------------------------------------------- helpers
@@ -542,13 +543,15 @@ def poses_from_file(sequence, cfg: PosesConfig, work_dir, progress: bool, seed: 
                       stationary=stopped if stopped.any() else None)
 
 
-def metric_scale(T: np.ndarray, points: np.ndarray, timestamps, cfg: PosesConfig, seed: int) -> tuple[float, dict]:
-    """The scale factor to metres by cfg.scale, whatever source gave the poses."""
+def metric_scale(T: np.ndarray, points: np.ndarray, timestamps, cfg: PosesConfig, seed: int,
+                 point_spans: np.ndarray | None = None) -> tuple[float, dict]:
+    """The scale factor to metres by cfg.scale, whatever source gave the poses
+    (point_spans: PoseResult's)."""
     if cfg.scale == "camera_height":
         if len(points) == 0:     # a pose file brings no sparse points to find the road plane in
             return 1.0, {"scale_method": "none",
                          "note": "poses taken as metric (scale=camera_height needs SfM points)"}
-        return scale_from_camera_height(T, points, cfg.camera_height_m, seed=seed)
+        return scale_from_camera_height(T, points, cfg.camera_height_m, seed=seed, point_spans=point_spans)
     if cfg.scale == "speed":
         return scale_from_speed(T, timestamps, cfg.speed_mps)
     if cfg.scale == "factor":
@@ -574,7 +577,7 @@ def estimate_poses(sequence, cfg: PosesConfig | None = None, work_dir: Path | st
     work_dir = Path(work_dir) if work_dir is not None else Path(str(sequence.source) + ".work")
     res = POSE_SOURCES.get(kind)(sequence, cfg, work_dir, progress, seed, where)
     t = time.perf_counter()
-    s, info = metric_scale(res.T_wc, res.points_world, sequence.timestamps, cfg, seed)
+    s, info = metric_scale(res.T_wc, res.points_world, sequence.timestamps, cfg, seed, res.point_spans)
     res.T_wc = scale_poses(res.T_wc, s)
     res.points_world = res.points_world * s
     res.quality.update(info)
@@ -669,7 +672,7 @@ def poses_from_colmap(sequence, cfg: PosesConfig, work_dir: Path, progress: bool
     for w in warnings:
         _say(progress, "warning: " + w)
     return PoseResult(T_wc=T, quality=quality, points_world=points, keyframes=keys, interpolated=interpolated,
-                      stationary=stopped if stopped.any() else None)
+                      stationary=stopped if stopped.any() else None, point_spans=model.get("point_spans"))
 
 
 def _register() -> None:

@@ -61,16 +61,27 @@ def _ransac_plane(P: np.ndarray, rng: np.random.Generator, iters: int, rel_thres
 
 
 def camera_heights(T_wc: np.ndarray, points_world: np.ndarray, num_cameras: int = 60, seed: int = 0,
-                   min_points: int = 30, max_normal_deg: float = 25.0) -> np.ndarray:
-    """Height (in model units) of sampled cameras above the road plane fitted locally; nan where no fit."""
+                   min_points: int = 30, max_normal_deg: float = 25.0, point_spans: np.ndarray | None = None,
+                   cam_frames: np.ndarray | None = None) -> np.ndarray:
+    """Height (in model units) of sampled cameras above the road plane fitted locally; nan where no fit.
+
+    point_spans (M, 2): the first and last frame of the model that made each point (windowed
+    SfM's window); a camera then uses only the points whose span holds its frame
+    (`cam_frames`, default 0..F-1). A drive that passes a place twice has the other pass's
+    points there, off by the drift between the passes, and a plane fitted to both passes'
+    road is neither (a 3,000-frame tour read 0.34-1.4 model units where each pass reads 0.35)."""
     T_wc = np.asarray(T_wc, dtype=np.float64)
-    P = np.asarray(points_world, dtype=np.float64)
+    P_all = np.asarray(points_world, dtype=np.float64)
     rng = np.random.default_rng(seed)
     sel = np.unique(np.linspace(0, len(T_wc) - 1, min(num_cameras, len(T_wc))).round().astype(int))
     out = np.full(len(sel), np.nan)
-    if len(P) == 0:
+    if len(P_all) == 0:
         return out
+    frames = np.arange(len(T_wc)) if cam_frames is None else np.asarray(cam_frames)
     for j, i in enumerate(sel):
+        P = P_all
+        if point_spans is not None:
+            P = P_all[(point_spans[:, 0] <= frames[i]) & (frames[i] <= point_spans[:, 1])]
         R, c = T_wc[i, :3, :3], T_wc[i, :3, 3]
         Pc = (P - c) @ R                     # camera frame: x right, y down, z forward
         x, y, z = Pc[:, 0], Pc[:, 1], Pc[:, 2]
@@ -95,12 +106,14 @@ def camera_heights(T_wc: np.ndarray, points_world: np.ndarray, num_cameras: int 
     return out
 
 
-def scale_drift(T_wc: np.ndarray, points_world: np.ndarray, num_cameras: int = 20) -> float | None:
+def scale_drift(T_wc: np.ndarray, points_world: np.ndarray, num_cameras: int = 20,
+                point_spans: np.ndarray | None = None, cam_frames: np.ndarray | None = None) -> float | None:
     """Spread of the camera height above the road along the drive: (p90 - p10) / median.
 
     The height is constant on a real drive, so a large spread means the model's scale
-    drifts (None when the road was found below fewer than 5 cameras)."""
-    h = camera_heights(T_wc, points_world, num_cameras=num_cameras)
+    drifts (None when the road was found below fewer than 5 cameras). point_spans,
+    cam_frames: as camera_heights."""
+    h = camera_heights(T_wc, points_world, num_cameras=num_cameras, point_spans=point_spans, cam_frames=cam_frames)
     h = h[np.isfinite(h)]
     if len(h) < 5:
         return None
@@ -108,11 +121,12 @@ def scale_drift(T_wc: np.ndarray, points_world: np.ndarray, num_cameras: int = 2
 
 
 def scale_from_camera_height(T_wc: np.ndarray, points_world: np.ndarray, camera_height_m: float,
-                             seed: int = 0) -> tuple[float, dict]:
-    """Factor that makes the median camera height above the road equal camera_height_m."""
+                             seed: int = 0, point_spans: np.ndarray | None = None) -> tuple[float, dict]:
+    """Factor that makes the median camera height above the road equal camera_height_m
+    (point_spans: as camera_heights, the cameras being frames 0..F-1)."""
     if not camera_height_m or camera_height_m <= 0:
         raise CloudaugError(f"poses.camera_height_m must be > 0 for scale=camera_height, got {camera_height_m}")
-    h = camera_heights(T_wc, points_world, seed=seed)
+    h = camera_heights(T_wc, points_world, seed=seed, point_spans=point_spans)
     ok = np.isfinite(h)
     if ok.sum() < max(3, 0.2 * len(h)):
         raise CloudaugError(

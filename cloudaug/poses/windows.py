@@ -322,6 +322,9 @@ def run_windowed_sfm(sequence, cfg, root: Path, keys: np.ndarray, refine: bool, 
             _say(progress, "scale along the windows from the camera height: factors "
                            + ", ".join(f"{x:.3f}" for x in anchor["factors"]))
     points = np.concatenate(pts).reshape(-1, 3)
+    # each point's window, so that a camera finds the road in its own pass (scale.camera_heights)
+    point_spans = np.concatenate([np.tile(np.array(span, np.int64), (len(P), 1)) for P, span in zip(pts, spans)]
+                                 ).reshape(-1, 2)
     for j in joins:
         _say(progress, f"join of windows {j['windows'][0]}-{j['windows'][1]}: RMS "
                        f"{j['rms_pct_of_window_path']:.3f} % of the window's path over {j['shared_frames']} frames")
@@ -330,7 +333,7 @@ def run_windowed_sfm(sequence, cfg, root: Path, keys: np.ndarray, refine: bool, 
     ts = _times(sequence) if times is None else np.asarray(times, dtype=np.float64)
     rj = [int(frames[j]) for j in rotation_jumps(T)]
     tj = [int(frames[j]) for j in translation_jumps(T, ts[frames])]
-    drift = scale_drift(T, points) if len(frames) >= 5 else None
+    drift = scale_drift(T, points, point_spans=point_spans, cam_frames=frames) if len(frames) >= 5 else None
     problems = [f"window {k} (frames {spans[k][0]}-{spans[k][1]}): {p}"
                 for k, r in enumerate(results) for p in r["checks"]["problems"]]
     if drift is not None and drift > 0.25:
@@ -370,4 +373,5 @@ def run_windowed_sfm(sequence, cfg, root: Path, keys: np.ndarray, refine: bool, 
                     "scale_anchor": anchor},
         "poses": {int(f): T for f, T in zip(frames, T)},
         "points": points,
+        "point_spans": point_spans,
     }
