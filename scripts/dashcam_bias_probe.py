@@ -38,6 +38,15 @@ STRETCHES = (("left bend", lambda t: t < -0.3), ("straight", lambda t: np.abs(t)
              ("right bend", lambda t: t > 0.3))
 
 
+def lane_centre_dx(route, s: float, lookahead_m: float, T_wc: np.ndarray, p: VehicleParams) -> float:
+    """The labels' Δx with the lane centre as the reference: the point of the lane centre's
+    camera path `lookahead_m` of path beyond arc length s, in the camera T_wc's frame."""
+    ahead = s + lookahead_m
+    h = route.heading_at(ahead)
+    xy = route.point_at(ahead) + p.cam_forward * np.array([np.cos(h), np.sin(h)])
+    return float(delta_x(T_wc, np.array([xy[0], xy[1], p.cam_height])))
+
+
 def training_drive(model: Path) -> dict:
     """Share of the dataset's base frames per stretch and their mean reference Δx."""
     from cloudaug.data import open_dataset
@@ -93,9 +102,7 @@ def main() -> None:
             rgb, depth = view.render(T)
             seg, s, _ = route.project(np.array([[veh.state.x, veh.state.y]]), hint)
             hint = int(seg[0])
-            ahead = float(s[0]) + L                   # the lane centre's camera point L ahead
-            xy = route.point_at(ahead) + p.cam_forward * np.array([np.cos(h := route.heading_at(ahead)), np.sin(h)])
-            true.append(delta_x(T, np.array([xy[0], xy[1], p.cam_height])))
+            true.append(lane_centre_dx(route, float(s[0]), L, T, p))
             pred.append(float(pol(rgb, depth if a.depth == "gt" else None, T)))
             junction.append(bool(town.in_junction(np.array([[veh.state.x, veh.state.y]]))[0]))
         veh.step(expert(veh.state))

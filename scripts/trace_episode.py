@@ -8,8 +8,8 @@ Drives start START of town01 (Town.eval_starts, as `sim eval --camera dashcam --
 does, WORK being scripts/dashcam_results.py's) and records per frame: the arc length `s` on
 the route, the rear axle's lateral offset from the lane centre (`lat_m`, + = left), the
 heading error, the model's Δx (`pred_dx`) against the lane centre's (`true_dx`: the point of
-the lane centre's camera path `lookahead_m` ahead, in the camera's frame, as
-scripts/dashcam_bias_probe.py), the steering command and whether the footprint is on lane.
+the lane centre's camera path `lookahead_m` ahead, in the camera's frame:
+scripts/dashcam_bias_probe.py's `lane_centre_dx`), the steering command and whether the footprint is on lane.
 Prints a summary: where the episode first left its lane, and the first frame (and its s)
 where the model's Δx and the lane centre's differ by more than 0.3 m.
 """
@@ -22,9 +22,9 @@ from pathlib import Path
 import numpy as np
 
 from cloudaug.commands.sim import _dashcam_eval, _load_policy, _town_choice
-from cloudaug.labels import delta_x
 from cloudaug.sim.dashcam import load_dashcam_config
 from cloudaug.sim.vehicle import PurePursuit, Vehicle
+from dashcam_bias_probe import lane_centre_dx  # noqa: E402  (the probe's truth, beside this script)
 
 
 def main() -> None:
@@ -57,10 +57,7 @@ def main() -> None:
         T = veh.camera_pose()
         seg, s, lat = route.project(np.array([[veh.state.x, veh.state.y]]), hint)
         hint = int(seg[0])
-        ahead = float(s[0]) + L                       # the lane centre's camera point L ahead
-        h = route.heading_at(ahead)
-        xy = route.point_at(ahead) + p.cam_forward * np.array([np.cos(h), np.sin(h)])
-        true_dx = float(delta_x(T, np.array([xy[0], xy[1], p.cam_height])))
+        true_dx = lane_centre_dx(route, float(s[0]), L, T, p)
         if pol is None:
             cmd, pred = expert(veh.state), None
         else:
