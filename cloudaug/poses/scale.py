@@ -69,7 +69,7 @@ def camera_heights(T_wc: np.ndarray, points_world: np.ndarray, num_cameras: int 
     SfM's window); a camera then uses only the points whose span holds its frame
     (`cam_frames`, default 0..F-1). A drive that passes a place twice has the other pass's
     points there, off by the drift between the passes, and a plane fitted to both passes'
-    road is neither (a 3,000-frame tour read 0.34-1.4 model units where each pass reads 0.35)."""
+    road is neither (a 3,000-frame tour read 0.33-1.39 model units where each pass read 0.34-0.36)."""
     T_wc = np.asarray(T_wc, dtype=np.float64)
     P_all = np.asarray(points_world, dtype=np.float64)
     rng = np.random.default_rng(seed)
