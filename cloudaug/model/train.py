@@ -53,6 +53,11 @@ class TrainConfig:
     # with this probability a cloud loses every point beyond a lateral distance on one side within
     # a band of depth (side_cutout); the lane, and so the label, stays
     side_cutout: float = 0.0
+    # imbalanced labels (one drive's bends mostly turn one way): each sample's squared error
+    # weighted by the smoothed density of its Δx to the power -label_balance, weights
+    # averaging 1 over the training set (label_balance_weights); 0 = plain MSE, 0.5 = the
+    # square-root inverse of Yang et al. 2021's label distribution smoothing
+    label_balance: float = 0.0
     feature_transform_weight: float = 0.001
     # exponential moving average of the weights (and BatchNorm statistics) per optimiser
     # step; validation, the best epoch and the checkpoint use the average (0 = off). 0.998
@@ -183,6 +188,46 @@ def subsample(points: torch.Tensor, n: int, gen: torch.Generator | None) -> torc
     return torch.gather(points, 1, idx.unsqueeze(-1).expand(B, n, 3))
 
 
+LDS_BINS = 64          # histogram bins over the training labels' range
+LDS_SIGMA_BINS = 2.0   # Gaussian smoothing of the histogram, in bins
+LDS_MAX_WEIGHT = 10.0  # cap before the weights are normalised: a lone outlier label must not dominate
+
+
+def label_balance_weights(dx: np.ndarray, beta: float, bins: int = LDS_BINS,
+                          sigma_bins: float = LDS_SIGMA_BINS) -> tuple[np.ndarray, np.ndarray]:
+    """Loss weights against an imbalanced label distribution (Yang et al., "Delving into
+    Deep Imbalanced Regression", ICML 2021: label distribution smoothing). The training
+    labels' histogram, smoothed by a Gaussian kernel (the density a label's neighbours
+    share), gives each label the weight density^-beta, capped at LDS_MAX_WEIGHT times the
+    smallest and scaled so the weights average 1 over ``dx``. Returns the inner bin edges
+    (for a bucketize of any label) and one weight per bin; labels outside the range fall in
+    the end bins. beta = 0 gives all ones."""
+    dx = np.asarray(dx, np.float64)
+    dx = dx[np.isfinite(dx)]
+    lo, hi = (float(dx.min()), float(dx.max())) if len(dx) else (0.0, 0.0)
+    if beta == 0 or hi <= lo:
+        return np.zeros(0), np.ones(1)
+    edges = np.linspace(lo, hi, bins + 1)
+    counts = np.histogram(dx, edges)[0].astype(np.float64)
+    r = int(np.ceil(3 * sigma_bins))
+    kernel = np.exp(-0.5 * (np.arange(-r, r + 1) / sigma_bins) ** 2)
+    density = np.convolve(np.pad(counts, r), kernel / kernel.sum(), mode="valid")
+    w = np.maximum(density, 1e-12) ** -float(beta)
+    w = np.minimum(w, LDS_MAX_WEIGHT * w[counts > 0].min())
+    w /= float((w * counts).sum() / counts.sum())
+    return edges[1:-1], w
+
+
+def _label_weigher(train_ds: Dataset, beta: float) -> Callable[[torch.Tensor], torch.Tensor]:
+    """label_balance_weights of the training labels, as a function of a batch's labels."""
+    labels = train_labels(train_ds)
+    if labels is None:
+        raise CloudaugError("label_balance needs the training labels, and this dataset is too large to scan "
+                            "for them (use a cloudaug dataset, whose labels are read directly)")
+    inner, w = (torch.as_tensor(a, dtype=torch.float32) for a in label_balance_weights(labels, beta))
+    return lambda dx: w.to(dx.device)[torch.bucketize(dx, inner.to(dx.device))]
+
+
 def _size(ds: Dataset) -> int:
     """len(ds): training reads map-style datasets (torch's Dataset type declares no __len__)."""
     if not isinstance(ds, Sized):
@@ -283,14 +328,17 @@ def _autocast(device: str, enabled: bool):
 
 @torch.no_grad()
 def evaluate_pointnet(model: PointNet, loader: DataLoader, num_points: int, alpha: float, seed: int,
-             device: str = "cpu", bf16: bool | None = None) -> dict:
+             device: str = "cpu", bf16: bool | None = None,
+             weigh: Callable[[torch.Tensor], torch.Tensor] | None = None) -> dict:
     """MSE and MAE of Δx (m) and MAE of δ = atan(α Δx) (rad) over a loader, eval mode
-    (bf16 autocast None = where native, as in training)."""
+    (bf16 autocast None = where native, as in training). With ``weigh`` (per-label loss
+    weights, as training with label_balance uses them) the loss is the weighted mean of the
+    squared errors; the MAEs stay plain."""
     bf16 = native_bf16(device) if bf16 is None else bf16
     was = model.training
     model.eval()
     gen = torch.Generator().manual_seed(seed)  # the same point subsets every epoch
-    se = ae = ase = 0.0
+    se = ae = ase = wsum = 0.0
     n = 0
     for batch in loader:
         pts, dx = unpack_batch(batch)
@@ -299,14 +347,16 @@ def evaluate_pointnet(model: PointNet, loader: DataLoader, num_points: int, alph
         with _autocast(device, bf16):
             pred = model(pts)
         pred = pred.float()
-        se += float(((pred - dx) ** 2).sum())
+        w = weigh(dx) if weigh is not None else torch.ones_like(dx)
+        se += float((w * (pred - dx) ** 2).sum())
+        wsum += float(w.sum())
         ae += float((pred - dx).abs().sum())
         ase += float((torch.atan(alpha * pred) - torch.atan(alpha * dx)).abs().sum())
         n += dx.numel()
     model.train(was)
     if n == 0:
         return {"loss": float("nan"), "mae_m": float("nan"), "mae_steer_rad": float("nan"), "n": 0}
-    return {"loss": se / n, "mae_m": ae / n, "mae_steer_rad": ase / n, "n": n}
+    return {"loss": se / wsum, "mae_m": ae / n, "mae_steer_rad": ase / n, "n": n}
 
 
 def _resolve_meta(meta: dict | None) -> tuple[dict, CloudsConfig, LabelsConfig]:
@@ -373,6 +423,8 @@ def train_pointnet(
         raise CloudaugError("epochs and batch size must be >= 1 and the learning rate > 0")
     if not 0.0 <= tcfg.ema_decay < 1.0:
         raise CloudaugError(f"ema_decay must be in [0, 1), got {tcfg.ema_decay}")
+    if tcfg.label_balance < 0:
+        raise CloudaugError(f"label_balance must be >= 0, got {tcfg.label_balance}")
 
     if isinstance(dataset, (str, Path)):
         train_ds, val_ds, test_ds, file_meta = open_splits(dataset)
@@ -386,6 +438,7 @@ def train_pointnet(
         mcfg.out_scale = auto_out_scale(train_labels(train_ds), mcfg.out_scale)
     alpha = labels_cfg.resolved_alpha()
     device = tcfg.device
+    weigh = _label_weigher(train_ds, tcfg.label_balance) if tcfg.label_balance > 0 else None
     bf16 = tcfg.bf16 = native_bf16(device) if tcfg.bf16 is None else bool(tcfg.bf16)   # the checkpoint says which
     say = log or (lambda s: None)
 
@@ -468,7 +521,8 @@ def train_pointnet(
             sched.apply()
             with _autocast(device, bf16):
                 pred = model(pts)
-            loss = torch.mean((pred.float() - dx) ** 2)
+            se = (pred.float() - dx) ** 2
+            loss = torch.mean(se if weigh is None else se * weigh(dx))
             if mcfg.feature_transform:
                 loss = loss + tcfg.feature_transform_weight * model.regularizer()
             opt.zero_grad(set_to_none=True)
@@ -486,7 +540,7 @@ def train_pointnet(
 
     def validate() -> dict:
         assert val_loader is not None                  # fit calls it only with a val split
-        v = evaluate_pointnet(kept, val_loader, tcfg.num_points, alpha, tcfg.seed + 3, device, bf16)
+        v = evaluate_pointnet(kept, val_loader, tcfg.num_points, alpha, tcfg.seed + 3, device, bf16, weigh)
         return {"val_loss": v["loss"], "val_mae_m": v["mae_m"], "val_mae_steer_rad": v["mae_steer_rad"]}
 
     def fmt(rec: dict) -> str:
@@ -501,7 +555,8 @@ def train_pointnet(
     say(f"train: profile {profile} ({MODEL_PROFILES[profile].note}); {_size(train_ds)} train / "
         f"{_size(val_ds) if val_ds is not None else 0} val samples, {tcfg.num_points} points, "
         f"batch {bs}, {tcfg.epochs} epochs, bf16 {'on' if bf16 else 'off'}, output bound ±{mcfg.out_scale:g} m"
-        + (f", weight EMA {tcfg.ema_decay:g}" if ema is not None else ""))
+        + (f", weight EMA {tcfg.ema_decay:g}" if ema is not None else "")
+        + (f", label balance {tcfg.label_balance:g}" if weigh is not None else ""))
     res = fit(kept, tcfg.epochs, tcfg.patience, train_epoch, validate if val_loader is not None else None,
               on_best=on_best, log=say, fmt=fmt)
     best, history = res.best, res.history
