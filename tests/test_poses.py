@@ -268,3 +268,28 @@ def test_unregistrable_video_gives_one_clear_error(tmp_path):
         estimate_poses(seq, PosesConfig(keyframe_min_flow_px=0, max_features=500), tmp_path / "w", progress=False)
     msg = str(e.value)
     assert "keyframes registered in the largest model" in msg and "Try:" in msg and "global" in msg
+
+
+class _Image:
+    def __init__(self, name, has_pose=True):
+        self.name, self.has_pose = name, has_pose
+
+
+class _Model:
+    """What drop_contained reads of a pycolmap Reconstruction: its images and their poses."""
+
+    def __init__(self, names, unposed=()):
+        self.images = {i: _Image(n) for i, n in enumerate(names)}
+        self.images.update({len(names) + i: _Image(n, False) for i, n in enumerate(unposed)})
+
+
+def test_models_inside_the_largest_are_dropped_and_fragments_kept():
+    from cloudaug.poses.colmap import drop_contained
+    largest = _Model([f"{i}.png" for i in range(300)])
+    inside = _Model(["10.png", "11.png", "12.png"])
+    # an unposed image outside the largest does not make a fragment: only registered ones count
+    inside_unposed = _Model(["5.png", "6.png"], unposed=["400.png"])
+    fragment = _Model(["299.png", "300.png", "301.png"])          # frames the largest lacks
+    kept, dropped = drop_contained([largest, inside, fragment, inside_unposed])
+    assert kept == [largest, fragment] and dropped == 2
+    assert drop_contained([largest]) == ([largest], 0) and drop_contained([]) == ([], 0)

@@ -206,6 +206,22 @@ def read_models(out_dir: Path) -> list:
     return sorted(recs, key=lambda r: r.num_reg_images(), reverse=True)
 
 
+def drop_contained(recs: list) -> tuple[list, int]:
+    """The models (largest first) less those whose every registered image is in the largest
+    too, and how many were dropped. The mappers may grow a new model from image pairs that an
+    earlier one registered already (a 300-frame town01 drive gave a model of all 300 frames
+    and one of 3 of them): such a model adds no frame, so it is no fragment."""
+    if len(recs) < 2:
+        return list(recs), 0
+
+    def names(rec) -> set[str]:
+        return {img.name for img in rec.images.values() if img.has_pose}
+
+    largest = names(recs[0])
+    kept = [recs[0]] + [r for r in recs[1:] if not names(r) <= largest]
+    return kept, len(recs) - len(kept)
+
+
 def model_poses(rec, name_to_frame: dict[str, int]) -> dict[int, np.ndarray]:
     """{frame index: T_wc (4, 4)} for every registered image of a reconstruction."""
     out = {}

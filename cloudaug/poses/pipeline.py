@@ -359,11 +359,12 @@ def _run_sfm(sequence, cfg: PosesConfig, root: Path, keys: np.ndarray, refine: b
                 (out_dir / str(k)).mkdir(parents=True, exist_ok=True)
                 r.write(out_dir / str(k))
             cache.mark(f"map_{mapper}", True)
+        recs, contained = colmap.drop_contained(recs)
         reg = recs[0].num_reg_images() if recs else 0
         checks = model_checks(recs[0], db_path, name_to_frame, ts, two_sided=times is not None) if recs else \
             {"problems": []}
         att = {"mapper": mapper, "registered": int(reg), "num_models": len(recs),
-               "model_sizes": [r.num_reg_images() for r in recs][:10],
+               "model_sizes": [r.num_reg_images() for r in recs][:10], "contained_models": contained,
                "mean_reproj_error_px": float(recs[0].compute_mean_reprojection_error()) if recs else None,
                "problems": checks["problems"], "seconds": time.perf_counter() - ta}
         attempts.append(att)
