@@ -91,3 +91,17 @@ def test_negative_balance_is_refused(tmp_path):
     with pytest.raises(CloudaugError, match="label_balance"):
         train_pointnet(_SameCloud([0.0, 1.0]), tmp_path / "m.pt", profile="fast", progress=False, log=None,
                        train_overrides={"label_balance": -1.0})
+
+
+def test_the_cli_trains_a_cloudaug_dataset_with_it(tmp_path):
+    from pathlib import Path
+
+    from click.testing import CliRunner
+
+    from cloudaug.cli import main
+    from cloudaug.model.checkpoint import load_checkpoint
+    golden = Path(__file__).parent / "golden" / "schema-1.1.zarr"
+    r = CliRunner().invoke(main, ["train", str(golden), "--out", str(tmp_path / "m.pt"), "--epochs", "1",
+                                  "--points", "16", "--label-balance", "0.5", "--quiet"])
+    assert r.exit_code == 0, r.output
+    assert load_checkpoint(tmp_path / "m.pt")["train_config"]["label_balance"] == 0.5
