@@ -15,7 +15,8 @@ left bend, above 0.3 m: a right bend, else straight; straights again split by wh
 car is in a junction area or not) the frames, the mean true and predicted Δx, the mean
 error (predicted - true; < 0: leans left) and the slope of predicted on true Δx (1: right
 scale; below 1 a car steered by the right gain under-steers). `--depth gt` hands the model
-the simulator's depth instead of its self-supervised network's.
+the simulator's depth instead of its self-supervised network's; `--depth-scale F` multiplies
+it by F (how far a global depth scale error moves the model's Δx).
 `training_drive`: the same stretches over the model's own dataset, from its labels (per base
 frame the median of dx + offset over the samples with no yaw: the reference's own Δx).
 `--dataset-only` prints that alone.
@@ -71,8 +72,12 @@ def main() -> None:
     ap.add_argument("--route", default="loop_cw")
     ap.add_argument("--every", type=int, default=3, help="predict on every N-th frame")
     ap.add_argument("--depth", choices=("selfsup", "gt"), default="selfsup", help="depth the model sees")
+    ap.add_argument("--depth-scale", type=float, default=1.0,
+                    help="with --depth gt: the simulator's depth times this factor (a global depth scale error)")
     ap.add_argument("--dataset-only", action="store_true", help="only the training drive's stretches")
     a = ap.parse_args()
+    if a.depth_scale != 1.0 and a.depth != "gt":
+        ap.error("--depth-scale scales the simulator's depth: it needs --depth gt")
     if a.dataset_only:
         print(json.dumps({"model": str(a.model), "training_drive": training_drive(a.model)}, indent=2))
         return
@@ -103,11 +108,12 @@ def main() -> None:
             seg, s, _ = route.project(np.array([[veh.state.x, veh.state.y]]), hint)
             hint = int(seg[0])
             true.append(lane_centre_dx(route, float(s[0]), L, T, p))
-            pred.append(float(pol(rgb, depth if a.depth == "gt" else None, T)))
+            pred.append(float(pol(rgb, depth * a.depth_scale if a.depth == "gt" else None, T)))
             junction.append(bool(town.in_junction(np.array([[veh.state.x, veh.state.y]]))[0]))
         veh.step(expert(veh.state))
     t, q, jn = np.array(true), np.array(pred), np.array(junction)
-    out: dict = {"model": str(a.model), "route": a.route, "depth": a.depth, "frames": len(t), "lookahead_m": L,
+    out: dict = {"model": str(a.model), "route": a.route, "depth": a.depth, "depth_scale": a.depth_scale,
+                 "frames": len(t), "lookahead_m": L,
                  "training_drive": training_drive(a.model)}
     straight = STRETCHES[1][1]
     for name, sel in STRETCHES + (("straight, junction", lambda t: straight(t) & jn),
