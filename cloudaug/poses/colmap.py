@@ -151,9 +151,9 @@ def incremental_options(refine_intrinsics: bool, seed: int, num_threads: int, re
     m.init_max_reg_trials = 2 if relaxed <= 1 else 4
     m.max_reg_trials = 3 if relaxed <= 1 else 5
     # local BA over the 20 images that share most points with the new one, not COLMAP's 6: a
-    # camera driving ahead sees a point over many frames, and the short window let the scale
-    # drift (300-frame town02 drive: ATE 0.213 -> 0.150 % of the path; town01 with 2 threads
-    # 0.361 -> 0.114 %; mapping ~10 % slower; docs/results/poses.md)
+    # camera driving ahead sees a point over many frames, and the short window let the
+    # trajectory drift (300-frame drives, ATE % of the path: town01 0.357 -> 0.138, town02
+    # 0.213 -> 0.197; docs/results/poses.md)
     m.ba_local_num_images = 20
     o.mapper = m
     o.init_num_trials = 200 if relaxed <= 1 else 400
