@@ -18,6 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
+from cloudaug.io.posefiles import read_poses
 from cloudaug.sim import build_town
 
 AHEAD = 10          # frames over which the heading change is taken
@@ -30,7 +31,7 @@ def main() -> None:
     ap.add_argument("--json", action="store_true", help="print JSON instead of lines")
     a = ap.parse_args()
     sim = json.loads((a.drive / "gt" / "sim.json").read_text())
-    T = np.loadtxt(a.drive / "gt" / "poses.txt").reshape(-1, 3, 4)
+    T, _ = read_poses(a.drive / "gt" / "poses.txt")
     route = build_town(sim["town"]).route(sim["route"])
     hint, lateral = None, []
     for xy in T[:, :2, 3]:

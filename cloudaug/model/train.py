@@ -218,9 +218,8 @@ def label_balance_weights(dx: np.ndarray, beta: float, bins: int = LDS_BINS,
     return edges[1:-1], w
 
 
-def _label_weigher(train_ds: Dataset, beta: float) -> Callable[[torch.Tensor], torch.Tensor]:
+def _label_weigher(labels: np.ndarray | None, beta: float) -> Callable[[torch.Tensor], torch.Tensor]:
     """label_balance_weights of the training labels, as a function of a batch's labels."""
-    labels = train_labels(train_ds)
     if labels is None:
         raise CloudaugError("label_balance needs the training labels, and this dataset is too large to scan "
                             "for them (use a cloudaug dataset, whose labels are read directly)")
@@ -434,11 +433,13 @@ def train_pointnet(
     meta, clouds_cfg, labels_cfg = _resolve_meta(meta)
     if "input_scale" not in (model_overrides or {}):
         mcfg.input_scale = 1.0 / float(clouds_cfg.max_depth)
-    if "out_scale" not in (model_overrides or {}):
-        mcfg.out_scale = auto_out_scale(train_labels(train_ds), mcfg.out_scale)
+    auto_scale = "out_scale" not in (model_overrides or {})
+    labels = train_labels(train_ds) if auto_scale or tcfg.label_balance > 0 else None   # read once, used by both
+    if auto_scale:
+        mcfg.out_scale = auto_out_scale(labels, mcfg.out_scale)
     alpha = labels_cfg.resolved_alpha()
     device = tcfg.device
-    weigh = _label_weigher(train_ds, tcfg.label_balance) if tcfg.label_balance > 0 else None
+    weigh = _label_weigher(labels, tcfg.label_balance) if tcfg.label_balance > 0 else None
     bf16 = tcfg.bf16 = native_bf16(device) if tcfg.bf16 is None else bool(tcfg.bf16)   # the checkpoint says which
     say = log or (lambda s: None)
 
