@@ -240,6 +240,26 @@ def test_two_concurrent_generates_never_both_write(drive, tmp_path):
     assert validate(tmp_path / "d.zarr") == []
 
 
+def test_lock_names_a_holder_that_has_not_yet_written_its_pid(tmp_path):
+    """The holder locks first and writes its pid just after: a run refused in between still names it."""
+    import fcntl
+    import threading
+
+    from cloudaug.shards.target import TargetLock
+    target = tmp_path / "d.zarr"
+    fd = os.open(tmp_path / ".d.zarr.lock", os.O_RDWR | os.O_CREAT, 0o644)
+    fcntl.flock(fd, fcntl.LOCK_EX)
+    late = threading.Timer(0.1, lambda: os.pwrite(fd, b"4242", 0))
+    late.start()
+    try:
+        with pytest.raises(CloudaugError, match=r"another cloudaug run \(pid 4242\)"):
+            with TargetLock(target):
+                pass
+    finally:
+        late.join()
+        os.close(fd)
+
+
 @pytest.mark.parametrize("fmt", ["zarr", "hdf5"])
 def test_reader_open_during_overwrite_raises(tmp_path, fmt):
     """fault-replaced-while-open: a reader never mixes the old and the new dataset."""

@@ -11,6 +11,7 @@ from __future__ import annotations
 import errno
 import fcntl
 import os
+import time
 import warnings
 from pathlib import Path
 
@@ -76,6 +77,16 @@ def held_lock_fds() -> list[int]:
     return [fd for fd, _ in _HELD.values()]
 
 
+def _holder_pid(fd: int, wait_s: float = 0.5) -> str:
+    """The pid the holder wrote into the lock file; it writes it just after locking, so wait briefly."""
+    deadline = time.monotonic() + wait_s
+    while True:
+        pid = os.pread(fd, 32, 0).decode(errors="replace").strip()
+        if pid or time.monotonic() > deadline:
+            return pid
+        time.sleep(0.01)
+
+
 class TargetLock:
     """Exclusive lock for writing `target` (a dataset path or a work folder).
 
@@ -106,7 +117,7 @@ class TargetLock:
                 fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
             except BlockingIOError:
                 try:
-                    pid = os.pread(fd, 32, 0).decode(errors="replace").strip()
+                    pid = _holder_pid(fd)
                 finally:
                     os.close(fd)
                 raise CloudaugError(f"{self.target}: another cloudaug run (pid {pid or '?'}) is writing this "
