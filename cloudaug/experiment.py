@@ -77,9 +77,12 @@ class ExperimentProfile:
     # a collision with one ends the episode
     record_traffic: int = 0
     eval_traffic: int = 0
-    # how a PointNet's Δx becomes steering in the closed loop (sim eval --steering): "dataset"
-    # atan(α·Δx), "vehicle" atan(W·κ) for the simulated car (camera 1.25 m ahead of its axle)
-    eval_steering: str = "dataset"
+    # how a PointNet's Δx becomes steering in the closed loop (sim eval --steering): "vehicle"
+    # atan(W·κ) for the simulated car (camera 1.25 m ahead of its axle), "dataset" atan(α·Δx)
+    # (the default until 2026-12-21: on six towns today's models drove as well or better with
+    # "vehicle", docs/results/steering_gain/). The cache key names only "vehicle", so the
+    # evaluations cached under "dataset" keep their keys
+    eval_steering: str = "vehicle"
 
 
 PROFILES = {

@@ -197,6 +197,8 @@ def write_report(result: dict, ex, results_dir: Path, models: dict, depth_model)
     if s.get("eval_steering") == "vehicle":
         traffic_text += (", the PointNets steering atan(W·κ) for the simulated car (κ = 2Δx/(L² + 2aL), its camera "
                          "a = 1.25 m ahead of the rear axle)")
+    else:                                          # results made before the setting existed used it too
+        traffic_text += ", the PointNets steering with the dataset's gain atan(α·Δx)"
     text = f"""# The paper's experiment in the built-in simulator
 
 Made by `{result['command']}` (profile `{result['profile']}`: {s.get('note', '')};

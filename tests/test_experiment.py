@@ -227,8 +227,9 @@ def test_traffic_reaches_the_recording_and_every_episode_and_keys_only_when_set(
     monkeypatch.setattr(cloudaug.sim, "record_drive", record)
     monkeypatch.setattr(cloudaug.sim, "evaluate", lambda policy, **kw: calls.append(("eval", kw["traffic"])) or {})
     monkeypatch.setattr(cloudaug.model, "load_policy", lambda *a, **k: None)
-    quiet = Experiment(PROFILES["fast"], {}, tmp_path, progress=False)
-    busy = Experiment(dataclasses.replace(PROFILES["fast"], record_traffic=10, eval_traffic=8), {}, tmp_path,
+    dataset_gain = dataclasses.replace(PROFILES["fast"], eval_steering="dataset")   # the older caches' gain
+    quiet = Experiment(dataset_gain, {}, tmp_path, progress=False)
+    busy = Experiment(dataclasses.replace(dataset_gain, record_traffic=10, eval_traffic=8), {}, tmp_path,
                       progress=False)
     d0, d1 = quiet.record("train", 0.0), busy.record("train", 0.0)
     assert d0 != d1 and calls == [("record", 0), ("record", 10)]
@@ -240,7 +241,7 @@ def test_traffic_reaches_the_recording_and_every_episode_and_keys_only_when_set(
     assert calls[2:] == [("eval", 0), ("eval", 8)]
     assert len(list((tmp_path / "evals").iterdir())) == 2
     # a cached evaluation counts the compute it took when made, once per cache file
-    again = Experiment(PROFILES["fast"], {}, tmp_path, progress=False)
+    again = Experiment(dataset_gain, {}, tmp_path, progress=False)
     again.evaluate(model, "selfsup", "town01")
     again.evaluate(model, "selfsup", "town01")
     assert list(again.eval_s.values()) == list(quiet.eval_s.values()) and len(again.eval_s) == 1

@@ -99,15 +99,20 @@ def test_cli_evaluates_a_model_with_selfsup_depth_in_a_seed_town(tmp_path, monke
     assert r.exit_code == 0, r.output
     js = json.loads(r.output)
     assert js["town"] == "seed:5" and len(js["episodes"]) == 1 and 0.0 <= js["ratio_on_lane"] <= 1.0
-    # --steering vehicle: the model steers for the simulated car (wheelbase, camera 1.25 m ahead of its axle)
+    # by default (and with --steering vehicle) the model steers for the simulated car (its
+    # wheelbase, camera 1.25 m ahead of its axle); --steering dataset keeps the dataset's alpha
     import cloudaug.sim
     seen: dict = {}
     monkeypatch.setattr(cloudaug.sim, "evaluate", lambda pol, **kw: seen.update(pol=pol) or {"episodes": []})
-    r = CliRunner().invoke(main, ["sim", "eval", str(model), "--depth", "selfsup", "--depth-model", str(depth),
-                                  "--steering", "vehicle", "--json"])
-    assert r.exit_code == 0, r.output
     p = VehicleParams()
-    assert (seen["pol"].wheelbase_m, seen["pol"].camera_ahead_m) == (p.wheelbase, p.cam_forward)
+    for flag, wheelbase in (([], p.wheelbase), (["--steering", "vehicle"], p.wheelbase), (["--steering", "dataset"], None)):
+        r = CliRunner().invoke(main, ["sim", "eval", str(model), "--depth", "selfsup", "--depth-model", str(depth),
+                                      *flag, "--json"])
+        assert r.exit_code == 0, r.output
+        assert json.loads(r.output)["steering"] == ("vehicle" if wheelbase else "dataset")
+        assert seen["pol"].wheelbase_m == wheelbase
+        if wheelbase:
+            assert seen["pol"].camera_ahead_m == p.cam_forward
     r = CliRunner().invoke(main, ["sim", "eval", "expert", "--steering", "vehicle"])
     assert r.exit_code != 0 and "needs a PointNet model" in r.output
 

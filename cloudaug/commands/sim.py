@@ -168,10 +168,10 @@ def _dashcam_eval(town, pol, spec: str, camera: str, config_file, lens_file, hoo
 @click.option("--hood-mask", type=click.Path(dir_okay=False), default=None,
               help="PNG mask (non-zero = hood) of the dash-cam frames the model ignores [default: the static "
                    "region of the model's dataset (frames.mask), else the camera's hood].")
-@click.option("--steering", type=click.Choice(["dataset", "vehicle"]), default="dataset", show_default=True,
-              help="How a PointNet model turns its Δx into a steering angle: the dataset's atan(α·Δx), or "
-                   "atan(W·κ) for the simulated car (its wheelbase W, camera position and limit; "
-                   "κ = 2Δx/(L² + 2aL), docs/model.md).")
+@click.option("--steering", type=click.Choice(["dataset", "vehicle"]), default=None,
+              help="How a PointNet model turns its Δx into a steering angle: atan(W·κ) for the simulated car "
+                   "(its wheelbase W, camera position and limit; κ = 2Δx/(L² + 2aL), docs/model.md), or the "
+                   "dataset's atan(α·Δx) [default: vehicle for a PointNet model; other policies steer directly].")
 def eval_cmd(policy, town, episodes, frames, noise, seed, depth, depth_model, as_json, plot, traffic, camera,
              dashcam_config, lens, hood_mask, steering):
     """Run POLICY (expert | expert:ROUTE | straight | MODEL.pt) closed loop; report the ratio on lane
@@ -188,12 +188,17 @@ def eval_cmd(policy, town, episodes, frames, noise, seed, depth, depth_model, as
     elif dashcam_config or lens or hood_mask:
         raise CloudaugError("--dashcam-config, --lens and --hood-mask need --camera dashcam")
     frames = 135 if frames is None else frames
-    if steering == "vehicle":
+    gain = None                                    # a policy that steers directly has none
+    if steering != "dataset":
         from cloudaug.sim.vehicle import VehicleParams, steer_for_vehicle
-        if not steer_for_vehicle(pol, kw.get("params") or VehicleParams()):
+        if steer_for_vehicle(pol, kw.get("params") or VehicleParams()):
+            gain = "vehicle"
+        elif steering == "vehicle":
             raise CloudaugError(f"--steering vehicle needs a PointNet model (a Δx output), not {policy}")
+    elif hasattr(getattr(pol, "inner", pol), "for_vehicle"):
+        gain = "dataset"
     res = evaluate(pol, town=t, episodes=episodes, frames=frames, noise=noise, seed=seed, traffic=traffic, **kw)
-    res["policy"] = policy
+    res["policy"], res["steering"] = policy, gain
     if plot:
         plot_eval(res, t, plot)
     if as_json:
