@@ -105,7 +105,7 @@ PROFILES = {
 
 # TrainConfig fields added after models were cached: in a model's key only when not at
 # their default (the way config options declare `since=`), so those models stay valid
-TRAIN_FIELDS_ADDED_LATER = {"ema_decay": 0.0, "label_balance": 0.0}
+TRAIN_FIELDS_ADDED_LATER = {"ema_decay": 0.0, "label_balance": 0.0, "roadside_shift": 0.0}
 
 
 def _settings_key(tcfg) -> dict:

@@ -2,11 +2,11 @@
 """Open-loop probe of a dash-cam model along a whole route: is its Δx biased to one side
 in bends? (issue 16: which way the closed-loop failures lean)
 
-    python scripts/dashcam_bias_probe.py MODEL.pt --work /tmp/dashcam [--route loop_cw] [--every 3]
+    python scripts/dashcam_bias_probe.py MODEL.pt --work /tmp/dashcam [--town town01] [--route loop_cw] [--every 3]
         [--depth selfsup|gt]
     python scripts/dashcam_bias_probe.py MODEL.pt --pinhole-depth-model DEPTH.pt ...   # a pinhole model
 
-The expert (pure pursuit on the lane centre) drives ROUTE of town01 with the dash-cam's
+The expert (pure pursuit on the lane centre) drives ROUTE of TOWN (town01) with the dash-cam's
 dynamics; every EVERY-th frame the model, run as `sim eval --camera dashcam --depth selfsup`
 runs it, predicts Δx from the dash-cam frame. The truth is the labels' Δx with the lane
 centre as the reference: the point of the lane centre's camera path `lookahead_m` of path
@@ -69,6 +69,7 @@ def main() -> None:
     ap.add_argument("--pinhole-depth-model", type=Path, default=None,
                     help="instead of the dash-cam: the simulator's pinhole camera and this depth network "
                          "(a model of `cloudaug experiment`, whose drives are pinhole)")
+    ap.add_argument("--town", default="town01", help="any simulator town (town01, seed:N, ...)")
     ap.add_argument("--route", default="loop_cw")
     ap.add_argument("--every", type=int, default=3, help="predict on every N-th frame")
     ap.add_argument("--depth", choices=("selfsup", "gt"), default="selfsup", help="depth the model sees")
@@ -81,7 +82,7 @@ def main() -> None:
     if a.dataset_only:
         print(json.dumps({"model": str(a.model), "training_drive": training_drive(a.model)}, indent=2))
         return
-    town = _town_choice("town01")
+    town = _town_choice(a.town)
     if a.pinhole_depth_model:
         pol = inner = _load_policy(str(a.model), a.depth, str(a.pinhole_depth_model))
         p, view = VehicleParams(), Renderer(town, DEFAULT_CAMERA)
@@ -112,7 +113,7 @@ def main() -> None:
             junction.append(bool(town.in_junction(np.array([[veh.state.x, veh.state.y]]))[0]))
         veh.step(expert(veh.state))
     t, q, jn = np.array(true), np.array(pred), np.array(junction)
-    out: dict = {"model": str(a.model), "route": a.route, "depth": a.depth, "depth_scale": a.depth_scale,
+    out: dict = {"model": str(a.model), "town": town.name, "route": a.route, "depth": a.depth, "depth_scale": a.depth_scale,
                  "frames": len(t), "lookahead_m": L,
                  "training_drive": training_drive(a.model)}
     straight = STRETCHES[1][1]

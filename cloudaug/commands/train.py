@@ -32,6 +32,9 @@ from cloudaug import CloudaugError
               help="Move each training point along its ray by 1 + N(0, sigma) (per-pixel depth error).")
 @click.option("--side-cutout", type=click.FloatRange(0, 1), default=None,
               help="Probability that a training cloud loses one roadside over a band of depth (a junction mouth).")
+@click.option("--roadside-shift", type=click.FloatRange(0, 1), default=None,
+              help="Probability that a training cloud's roadside beyond the lane moves outward over a band of "
+                   "depth (a parking bay, a shoulder).")
 @click.option("--label-balance", type=click.FloatRange(0, None), default=None,
               help="Weight each sample's loss by its label's smoothed density to the power -B (0 = plain MSE).")
 @click.option("--ema-decay", type=click.FloatRange(0, 1, max_open=True), default=None,
@@ -43,7 +46,8 @@ from cloudaug import CloudaugError
 @click.option("--json", "as_json", is_flag=True, help="Print the final metrics as JSON.")
 @click.option("--quiet", is_flag=True, help="No progress bar or per-epoch lines.")
 def train_cmd(inputs, out, model_kind, profile, epochs, batch_size, lr, seed, patience, num_points, bf16, mirror,
-              scale_jitter, depth_noise, side_cutout, label_balance, ema_decay, workers, device, threads, as_json, quiet):
+              scale_jitter, depth_noise, side_cutout, roadside_shift, label_balance, ema_decay, workers, device, threads,
+              as_json, quiet):
     """Train a steering model on DATASET and write the best checkpoint to --out.
 
     Each epoch reports the validation loss (MSE of Δx, m²) and MAE (m and degrees of
@@ -67,7 +71,8 @@ def train_cmd(inputs, out, model_kind, profile, epochs, batch_size, lr, seed, pa
         from cloudaug.model.train import train_pointnet
         overrides = {k: v for k, v in {"patience": patience, "num_points": num_points, "bf16": bf16,
                                        "mirror": mirror, "scale_jitter": scale_jitter, "depth_noise": depth_noise,
-                                       "side_cutout": side_cutout, "label_balance": label_balance, "ema_decay": ema_decay,
+                                       "side_cutout": side_cutout, "roadside_shift": roadside_shift,
+                                       "label_balance": label_balance, "ema_decay": ema_decay,
                                        "workers": workers, "device": device,
                                        "threads": threads}.items() if v is not None}
         res = train_pointnet(src, out, profile=profile, epochs=epochs, batch_size=batch_size, lr=lr, seed=seed,

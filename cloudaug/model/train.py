@@ -53,6 +53,10 @@ class TrainConfig:
     # with this probability a cloud loses every point beyond a lateral distance on one side within
     # a band of depth (side_cutout); the lane, and so the label, stays
     side_cutout: float = 0.0
+    # augmentation for roadsides set back from the lane (parking bays, shoulders, wider roads):
+    # with this probability one side's points beyond a lateral distance from the reference
+    # path move outward, within a band of depth (roadside_shift); the label stays
+    roadside_shift: float = 0.0
     # imbalanced labels (one drive's bends mostly turn one way): each sample's squared error
     # weighted by the smoothed density of its Δx to the power -label_balance, weights
     # averaging 1 over the training set (label_balance_weights); 0 = plain MSE, 0.5 = the
@@ -120,6 +124,49 @@ def side_cutout(pts: torch.Tensor, prob: float, max_distance: float,
     return torch.where(drop[..., None], copies, pts), drop
 
 
+# roadside_shift's random region and shift, as fractions of the clouds' max distance (a car's
+# 20 m clouds: points 2-4 m beside the reference path, over 4-12 m of depth, move 0.5-2 m out)
+SHIFT_LATERAL = (0.1, 0.2)
+SHIFT_DISTANCE = (0.025, 0.1)
+
+
+def reference_lateral(z: torch.Tensor, dx: torch.Tensor, offset: torch.Tensor, yaw: torch.Tensor,
+                      lookahead: float) -> torch.Tensor:
+    """Lateral position (camera x) of the reference path at depth z, for clouds whose camera
+    sits `offset` beside the reference and is turned by `yaw` (both (B,), as samples/offset
+    and samples/yaw): x(z) = -offset - z·tan(yaw) + c·z², with c such that x(L) = Δx at the
+    look-ahead L. A parabola: good near the camera, rough far into a tight bend."""
+    o, t = offset[:, None], torch.tan(yaw)[:, None]
+    c = (dx[:, None] + o + lookahead * t) / lookahead ** 2
+    return -o - z * t + c * z * z
+
+
+def roadside_shift(pts: torch.Tensor, dx: torch.Tensor, offset: torch.Tensor, yaw: torch.Tensor, prob: float,
+                   max_distance: float, lookahead: float, gen: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:
+    """(B, N, 3) camera-frame clouds (x right, z forward) where, with probability `prob` per
+    cloud, one roadside is set back: every point farther than a lateral distance from the
+    reference path on that side (`reference_lateral`), with z in a band [z0, z0 + length),
+    moves outward along x by one distance. The lane (its markings lie within the lateral
+    distance) and so the label stay; a net taught with it cannot read the lane from the kerb
+    alone. Returns (clouds, moved mask (B, N))."""
+    B = pts.shape[0]
+
+    def uniform(lo_hi: tuple[float, float]) -> torch.Tensor:
+        lo, hi = lo_hi
+        return (lo + (hi - lo) * torch.rand(B, 1, generator=gen)) * max_distance
+
+    apply = torch.rand(B, 1, generator=gen) < prob
+    side = torch.where(torch.rand(B, 1, generator=gen) < 0.5, -1.0, 1.0)
+    lateral, shift = uniform(SHIFT_LATERAL), uniform(SHIFT_DISTANCE)
+    length, z0 = uniform(CUTOUT_LENGTH), uniform((0.0, 1.0 - CUTOUT_LENGTH[0]))
+    x, z = pts[..., 0], pts[..., 2]
+    rel = x - reference_lateral(z, dx, offset, yaw, lookahead)
+    move = apply & (side * rel > lateral) & (z >= z0) & (z < z0 + length)
+    out = pts.clone()
+    out[..., 0] = torch.where(move, x + side * shift, x)
+    return out, move
+
+
 @dataclass
 class ModelProfile:
     """A named PointNet architecture + training recipe (``cloudaug train --profile``)."""
@@ -177,6 +224,14 @@ def unpack_batch(batch: Any) -> tuple[torch.Tensor, torch.Tensor]:
     pts = torch.as_tensor(pts).float()
     dx = torch.as_tensor(dx).float().reshape(-1)
     return pts, dx
+
+
+def _pose_fields(batch: Any, n: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """The batch's samples/offset and samples/yaw; zeros for tuple batches, which carry neither."""
+    if isinstance(batch, dict) and "offset" in batch and "yaw" in batch:
+        return (torch.as_tensor(batch["offset"]).float().reshape(-1),
+                torch.as_tensor(batch["yaw"]).float().reshape(-1))
+    return torch.zeros(n), torch.zeros(n)
 
 
 def subsample(points: torch.Tensor, n: int, gen: torch.Generator | None) -> torch.Tensor:
@@ -508,6 +563,10 @@ def train_pointnet(
             if pts.shape[0] < 2 and batch_stats:
                 continue
             pts = subsample(pts, tcfg.num_points, sub_gen)
+            if tcfg.roadside_shift > 0:       # before mirroring: offset and yaw are the unmirrored sample's
+                offset, yaw = _pose_fields(batch, len(dx))
+                pts, _ = roadside_shift(pts, dx, offset, yaw, tcfg.roadside_shift, float(clouds_cfg.max_depth),
+                                        float(labels_cfg.lookahead_m), aug_gen)
             if tcfg.mirror:
                 flip = torch.rand(pts.shape[0], generator=aug_gen) < 0.5
                 sign = torch.where(flip, -1.0, 1.0)
