@@ -161,14 +161,18 @@ def test_model_cache_key_follows_the_resolved_training_settings(tmp_path, monkey
     assert ex.train(ds, "ours", 0) != key
     monkeypatch.undo()
     # a training field added later enters the key only when set: cached models stay valid
-    # (the key of a model cached before ema_decay, label_balance and roadside_shift existed)
+    # (the key of a model cached before ema_decay, label_balance and roadside_shift existed);
+    # the fast profile now sets roadside_shift, so its models are new ones
     import dataclasses
     tcfg = dataclasses.asdict(MODEL_PROFILES["fast"].train)
     old_key = _key(ds.name, dataclasses.asdict(MODEL_PROFILES["fast"].model),
                    {k: v for k, v in {**tcfg, "seed": 0, "epochs": 15, "patience": 15}.items()
                     if k not in ("ema_decay", "label_balance", "roadside_shift")})
     monkeypatch.setattr(Experiment, "_model", lambda self, name, key, what, train: key)
-    assert ex.train(ds, "ours", 0) == old_key
+    assert ex.train(ds, "ours", 0) != old_key
+    before = Experiment(dataclasses.replace(PROFILES["fast"], train_overrides={"patience": 15, "roadside_shift": 0.0}),
+                        {}, tmp_path, progress=False)
+    assert before.train(ds, "ours", 0) == old_key
     ema = Experiment(dataclasses.replace(PROFILES["fast"], train_overrides={"patience": 15, "ema_decay": 0.998}),
                      {}, tmp_path, progress=False)
     assert ema.train(ds, "ours", 0) != old_key

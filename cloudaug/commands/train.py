@@ -34,7 +34,7 @@ from cloudaug import CloudaugError
               help="Probability that a training cloud loses one roadside over a band of depth (a junction mouth).")
 @click.option("--roadside-shift", type=click.FloatRange(0, 1), default=None,
               help="Probability that a training cloud's roadside beyond the lane moves outward over a band of "
-                   "depth (a parking bay, a shoulder).")
+                   "depth (a parking bay, a shoulder) [default: the profile's, fast 0.5, paper 0].")
 @click.option("--label-balance", type=click.FloatRange(0, None), default=None,
               help="Weight each sample's loss by its label's smoothed density to the power -B (0 = plain MSE).")
 @click.option("--ema-decay", type=click.FloatRange(0, 1, max_open=True), default=None,

@@ -189,9 +189,13 @@ MODEL_PROFILES: dict[str, ModelProfile] = {
     "fast": ModelProfile(
         # the BatchNorm head for the reason above: with a LayerNorm head the narrow net did not
         # learn on a 1:10-scale drive (offsets of +-0.2 m)
+        # roadside shift: a town01 drive's nets read the lane from its kerbs; with it they kept
+        # 0.883 of four generated towns instead of 0.807 (seed:1002, kerbs set back by parking
+        # bays: 0.827 against 0.570), 0.959 of the built-in towns against 0.956
+        # (docs/results/levers.md). The paper profile stays the paper's
         PointNetConfig(mlp=(64, 64, 64, 128, 256), head=(128, 64), dropout=0.0, norm="layer", head_norm="batch"),
-        TrainConfig(num_points=1024, epochs=8, batch_size=32, lr=2e-3, patience=3),
-        "narrow PointNet for CPU runs: 256-d global feature, 1024 points, few epochs, BatchNorm head",
+        TrainConfig(num_points=1024, epochs=8, batch_size=32, lr=2e-3, patience=3, roadside_shift=0.5),
+        "narrow PointNet for CPU runs: 256-d global feature, 1024 points, few epochs, BatchNorm head, roadside shift",
     ),
 }
 
