@@ -41,9 +41,10 @@ def test_the_cli_passes_the_augmentation_to_training(tmp_path):
     golden = Path(__file__).parent / "golden" / "schema-1.1.zarr"
     r = CliRunner().invoke(main, ["train", str(golden), "--out", str(tmp_path / "m.pt"), "--epochs", "1",
                                   "--points", "16", "--scale-jitter", "0.1", "--depth-noise", "0.05", "--side-cutout", "0.5",
-                                  "--quiet"])
+                                  "--roadside-shift", "0.25", "--quiet"])
     assert r.exit_code == 0, r.output
     tc = load_checkpoint(tmp_path / "m.pt")["train_config"]
     assert tc["scale_jitter"] == 0.1 and tc["depth_noise"] == 0.05 and tc["side_cutout"] == 0.5
+    assert tc["roadside_shift"] == 0.25
     r = CliRunner().invoke(main, ["train", str(golden), "--out", str(tmp_path / "m2.pt"), "--scale-jitter", "2"])
     assert r.exit_code == 2 and "scale-jitter" in r.output

@@ -81,16 +81,3 @@ def test_probability_zero_is_identity():
     out, moved = roadside_shift(pts, zeros, zeros, zeros, 0.0, 20.0, L, torch.Generator().manual_seed(2))
     assert torch.equal(out, pts) and not moved.any()
 
-
-def test_the_cli_trains_with_it(tmp_path):
-    from pathlib import Path
-
-    from click.testing import CliRunner
-
-    from cloudaug.cli import main
-    from cloudaug.model.checkpoint import load_checkpoint
-    golden = Path(__file__).parent / "golden" / "schema-1.1.zarr"
-    r = CliRunner().invoke(main, ["train", str(golden), "--out", str(tmp_path / "m.pt"), "--epochs", "1",
-                                  "--points", "16", "--roadside-shift", "0.5", "--quiet"])
-    assert r.exit_code == 0, r.output
-    assert load_checkpoint(tmp_path / "m.pt")["train_config"]["roadside_shift"] == 0.5
