@@ -43,7 +43,8 @@ def main() -> None:
         m = off[sel] == o
         out["per_offset"][f"{o:+.2f}"] = {"samples": int(m.sum()), "mean_error": float(err[m].mean()),
                                          "mae": float(np.abs(err[m]).mean())}
-    ref = sel[off[sel] == 0]
+    at_ref = off[sel] == 0
+    ref = sel[at_ref]
     straight = np.abs(dx[ref]) <= 0.3
     from_frames = []
     for j in ref:
@@ -51,7 +52,7 @@ def main() -> None:
         if bgr is None:
             raise SystemExit(f"error: {a.frames / f'{int(fr[j]):06d}.png'}: cannot read the frame")
         from_frames.append(st(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)) - dx[j])
-    e_ds, e_fr = err[off[sel] == 0], np.array(from_frames)
+    e_ds, e_fr = err[at_ref], np.array(from_frames)
     out["reference"] = {"straight_frames": int(straight.sum()),
                         "dataset_cloud": {"mean_error": float(e_ds.mean()), "straight": float(e_ds[straight].mean())},
                         "cloud_from_frame": {"mean_error": float(e_fr.mean()), "straight": float(e_fr[straight].mean())}}
