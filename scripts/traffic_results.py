@@ -7,7 +7,8 @@ default docs/results/traffic.json), so the steps can run one at a time:
     nice -n 10 .venv/bin/cloudaug sim record --out /tmp/trd/clutter01_t0 --town clutter01 --frames 300
     nice -n 10 .venv/bin/python scripts/traffic_results.py ghosts /tmp/trd/clutter01_t10
     nice -n 10 .venv/bin/python scripts/traffic_results.py poses /tmp/trd/clutter01_t10 /tmp/trd/clutter01_t0
-    nice -n 10 .venv/bin/python scripts/traffic_results.py depth /tmp/trd/clutter01_t10 --time-budget 1500 [--automask off]
+    nice -n 10 .venv/bin/python scripts/traffic_results.py depth /tmp/trd/clutter01_t10 --time-budget 1500 \
+        [--automask off] [--dynamic-mask gt]
     nice -n 10 .venv/bin/python scripts/traffic_results.py render /tmp/trd/clutter01_t10
     nice -n 10 .venv/bin/python scripts/traffic_results.py eval clutter01 town02
     .venv/bin/cloudaug experiment --config datasets/traffic.yaml --profile fast --only ours \
@@ -102,9 +103,11 @@ def cmd_depth(args) -> dict:
     d = load_drive(drive)
     prof = get_profile(args.profile, steps=args.steps)
     automask = args.automask == "on"
-    work = Path(args.work) / f"{drive.name}.depth_{args.profile}_{args.automask}"
+    work = Path(args.work) / f"{drive.name}.depth_{args.profile}_{args.automask}_{args.dynamic_mask}"
     t = time.perf_counter()
-    kw = {} if automask else {"automask": False}     # the trainer auto-masks by default
+    kw: dict = {} if automask else {"automask": False}     # the trainer auto-masks by default
+    if args.dynamic_mask == "gt":         # the oracle: the simulator's moving-vehicle pixels
+        kw["dynamic_mask"] = d.instances > 0
     res = train_depth(np.stack(d.rgb), d.T_wc, d.camera, prof, work, seed=0, progress=False,
                       time_budget_s=args.time_budget, **kw)
     pred = res.model.predict_batch(np.stack(d.rgb), out_size=(d.camera.width, d.camera.height))
@@ -118,7 +121,8 @@ def cmd_depth(args) -> dict:
         return float(np.mean(np.abs(p - gt[m]) / gt[m])) if m.any() else None
 
     # per-frame median scaling is NOT applied: the poses are metric, so is the depth
-    row = {"profile": prof.name, "steps": res.info.get("steps"), "automask": automask, "absrel_all_20m": absrel(valid),
+    row = {"profile": prof.name, "steps": res.info.get("steps"), "automask": automask,
+           "dynamic_mask": args.dynamic_mask, "absrel_all_20m": absrel(valid),
            "absrel_static_20m": absrel(stat), "absrel_vehicles_20m": absrel(veh),
            "vehicle_pixels_20m": int(veh.sum()), "train_s": round(time.perf_counter() - t, 1),
            "used_pixel_fraction": res.info.get("used_pixel_fraction")}
@@ -207,6 +211,8 @@ def main() -> None:
     ap.add_argument("--profile", default="default")
     ap.add_argument("--steps", type=int, default=None)
     ap.add_argument("--automask", choices=["on", "off"], default="on")
+    ap.add_argument("--dynamic-mask", choices=["none", "gt"], default="none",
+                    help="depth: pixels kept out of the photometric loss (gt: the simulator's vehicles, an oracle)")
     ap.add_argument("--traffic", type=int, default=10, help="eval: vehicles per episode")
     ap.add_argument("--time-budget", type=float, default=None, help="depth: stop training after this many seconds")
     ap.add_argument("--paper10-modes", default="missing", help="ghosts: fill-in modes (off variants) for the 10 offsets")
@@ -217,7 +223,8 @@ def main() -> None:
     t = time.time()
     res = {"ghosts": cmd_ghosts, "poses": cmd_poses, "depth": cmd_depth, "render": cmd_render,
            "eval": cmd_eval}[args.step](args)
-    key = args.step if args.step != "depth" else f"depth_{args.profile}_automask_{args.automask}"
+    key = args.step if args.step != "depth" else f"depth_{args.profile}_automask_{args.automask}" + (
+        f"_dynamic_mask_{args.dynamic_mask}" if args.dynamic_mask != "none" else "")
     if isinstance(res, dict):
         res["wall_s"] = round(time.time() - t, 1)
     merge(Path(args.json), key, res)

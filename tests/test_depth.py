@@ -175,6 +175,29 @@ def test_invalid_pixels_never_reach_the_loss():
     assert float(loss3) == 0.0
 
 
+def test_a_per_source_mask_removes_only_that_source_as_candidate():
+    """source_valid as one mask per source: a target pixel whose warp lands on a masked pixel
+    of source 1 still takes source 0 (its error, not source 1's); masked in both, it is out."""
+    W, H = 64, 32
+    cam = Camera.from_fov(W, H, 90.0)
+    torch.manual_seed(1)
+    tgt = torch.rand(1, 3, H, W)
+    good, bad = tgt.clone(), torch.rand(1, 3, H, W)        # identity pose: source 0 matches exactly
+    T_st = [_t(np.eye(4))[None]] * 2
+    K = _t(cam.K)[None]
+    depth = torch.full((1, 1, H, W), 5.0)
+    masked = torch.ones(1, 1, H, W, dtype=torch.bool)
+    masked[..., :, 20:40] = False
+    _, both = min_reprojection_loss(tgt, [bad, good], depth, K, T_st, automask=False, source_valid=masked)
+    loss, one = min_reprojection_loss(tgt, [bad, good], depth, K, T_st, automask=False,
+                                      source_valid=[torch.ones_like(masked), masked])
+    assert not bool(both["mask"][..., :, 22:38].any())           # masked for every source: no candidate
+    assert bool(one["mask"][..., 4:-4, 22:38].all())             # source 0 remains a candidate there
+    # where source 1 (the exact match) is masked, the error is source 0's; elsewhere it is 0
+    unmasked, _ = min_reprojection_loss(tgt, [bad, good], depth, K, T_st, automask=False)
+    assert float(unmasked) < 1e-5 and float(loss) > 0.05
+
+
 def test_automask_hides_static_pixels():
     cam = Camera.from_fov(64, 32, 90.0)
     img = torch.rand(1, 3, 32, 64)
@@ -212,6 +235,22 @@ def test_training_lowers_loss_and_resumes(tmp_path):
     assert d.shape == seq.images.shape[1:3] and d.dtype == np.float32
     assert np.all(np.isfinite(d)) and d.min() > 0
     np.testing.assert_allclose(m.predict_batch(seq.images[:2])[0], d, rtol=1e-5)
+
+
+def test_dynamic_pixels_stay_out_of_the_loss(tmp_path):
+    """A per-frame dynamic mask keeps its pixels out of the photometric loss (fewer pixels
+    used, a different model fingerprint); a mask of the wrong shape is a clear error."""
+    seq, T, _ = scene_sequence(4, 96, 32)
+    prof = get_profile("fast", width=96, height=32, steps=1, batch=2, num_scales=1)
+    plain = train_depth(seq.images, T, seq.camera, prof, tmp_path / "plain", progress=False, automask=False)
+    dyn = np.zeros(seq.images.shape[:3], bool)
+    dyn[:, :, 48:] = True                        # the right half of every frame may move
+    masked = train_depth(seq.images, T, seq.camera, prof, tmp_path / "masked", progress=False, automask=False,
+                         dynamic_mask=dyn)
+    assert masked.info["used_pixel_fraction"] < 0.55 * plain.info["used_pixel_fraction"]
+    assert masked.model.meta["fingerprint"] != plain.model.meta["fingerprint"]
+    with pytest.raises(CloudaugError, match="dynamic_mask"):
+        train_depth(seq.images, T, seq.camera, prof, tmp_path / "bad", progress=False, dynamic_mask=dyn[:, :16])
 
 
 def test_checkpoints_load_with_weights_only(tmp_path):

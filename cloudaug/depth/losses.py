@@ -121,7 +121,7 @@ def min_reprojection_loss(target: torch.Tensor, sources: list[torch.Tensor], dep
                           generator: torch.Generator | None = None,
                           identity: torch.Tensor | None = None,
                           exposure: bool = False,
-                          source_valid: torch.Tensor | None = None) -> tuple[torch.Tensor, dict]:
+                          source_valid: torch.Tensor | list[torch.Tensor] | None = None) -> tuple[torch.Tensor, dict]:
     """Per-pixel minimum reprojection with auto-masking (monodepth2).
 
     target (B,3,H,W), sources list of S (B,3,H,W), depth (B,1,H,W), K (B,3,3), T_st list of
@@ -135,8 +135,8 @@ def min_reprojection_loss(target: torch.Tensor, sources: list[torch.Tensor], dep
     warped source is brightness-matched to the target over its valid pixels
     (`match_brightness`) before the photometric error, and so is each unwarped source of the
     identity error. `source_valid` (B,1,H,W) bool, the pixels of every source that may be
-    sampled (e.g. not a static hood): a target pixel whose warp lands outside them is no
-    candidate for that source.
+    sampled (e.g. not a static hood), or a list of S such masks, one per source: a target
+    pixel whose warp lands outside them is no candidate for that source.
     Returns (mean loss over used pixels, info with the used-pixel mask `mask` (B,1,H,W)).
     """
     S = len(sources)
@@ -144,7 +144,8 @@ def min_reprojection_loss(target: torch.Tensor, sources: list[torch.Tensor], dep
     src = torch.cat(sources, 0)
     tgt = target.repeat(S, 1, 1, 1)
     if source_valid is not None:          # warp the sources' valid pixels along, as a fourth channel
-        src = torch.cat([src, source_valid.to(src.dtype).repeat(S, 1, 1, 1)], 1)
+        sv = torch.cat(source_valid, 0) if isinstance(source_valid, list) else source_valid.repeat(S, 1, 1, 1)
+        src = torch.cat([src, sv.to(src.dtype)], 1)
     warped, valid = warp(src, depth.repeat(S, 1, 1, 1), K.repeat(S, 1, 1), torch.cat(T_st, 0), grid)
     if source_valid is not None:
         valid = valid & (warped[:, 3:] > 0.999)

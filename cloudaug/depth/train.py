@@ -231,11 +231,31 @@ class TrainResult:
     info: dict = field(default_factory=dict)
 
 
+def _loss_pixels(static_mask: np.ndarray | None, dynamic_mask: np.ndarray | None, w: int, h: int) -> torch.Tensor:
+    """(F or 1, 1, h, w) bool: the pixels of each frame (or of all, with only a static mask)
+    that may enter the photometric loss at training size w x h."""
+    keep = np.ones((1, h, w), bool)
+    if static_mask is not None:
+        keep &= (cv2.resize(np.asarray(static_mask, np.uint8), (w, h), interpolation=cv2.INTER_NEAREST) == 0)[None]
+    if dynamic_mask is not None:      # area-resized: a pixel any part of which is dynamic is dynamic
+        keep = keep & np.stack([cv2.resize(m.astype(np.float32), (w, h), interpolation=cv2.INTER_AREA) == 0
+                                for m in dynamic_mask])
+    return torch.from_numpy(keep)[:, None]
+
+
+def _rows(keep: torch.Tensor | None, frames: np.ndarray, batch: int) -> torch.Tensor | None:
+    """The loss pixels of these frames, (batch, 1, h, w)."""
+    if keep is None:
+        return None
+    return keep[torch.from_numpy(np.asarray(frames))] if keep.shape[0] > 1 else keep.expand(batch, *keep.shape[1:])
+
+
 def train_depth(images: np.ndarray, T_wc: np.ndarray, camera: Camera, profile: Profile, work_dir: str | Path,
                 seed: int = 0, exclude: np.ndarray | None = None, points_world: np.ndarray | None = None,
                 progress: bool = True, time_budget_s: float | None = None, ckpt_every_s: float = 60.0,
                 prefix: str = "depth", exposure_compensation: bool = False,
-                static_mask: np.ndarray | None = None, automask: bool = True) -> TrainResult:
+                static_mask: np.ndarray | None = None, automask: bool = True,
+                dynamic_mask: np.ndarray | None = None) -> TrainResult:
     """Train (or resume, or reuse) a depth network on one posed sequence.
 
     images (F,H,W,3) uint8 RGB, T_wc (F,4,4) metric camera-to-world (rows with non-finite
@@ -246,6 +266,10 @@ def train_depth(images: np.ndarray, T_wc: np.ndarray, camera: Camera, profile: P
     that never move with the scene (a car's hood) never reach the photometric loss.
     `automask=False` switches monodepth2's auto-masking off (an ablation: then pixels whose
     unwarped error beats the warped one, e.g. a car moving with the camera, reach the loss).
+    `dynamic_mask` (F,H,W) bool: per frame, pixels that may have moved (other vehicles); they
+    are neither a target of the photometric loss nor sampled as a source, so a moving car's
+    depth comes from the network's prior (learnt on the static world) and smoothness, not
+    from a static-scene reading of its motion.
     Files in work_dir: `{prefix}_ckpt.pt` (resumable state) and `{prefix}_model.pt`.
     """
     images = np.asarray(images)
@@ -278,6 +302,12 @@ def train_depth(images: np.ndarray, T_wc: np.ndarray, camera: Camera, profile: P
         extra["exposure_compensation"] = True
     if static_mask is not None:
         extra["static_mask"] = hashlib.sha256(np.packbits(np.asarray(static_mask, bool)).tobytes()).hexdigest()
+    if dynamic_mask is not None:
+        dynamic_mask = np.asarray(dynamic_mask, bool)
+        if dynamic_mask.shape != images.shape[:3]:
+            raise CloudaugError(f"self-supervised depth: dynamic_mask has shape {dynamic_mask.shape}, "
+                                f"the images {images.shape[:3]}")
+        extra["dynamic_mask"] = hashlib.sha256(np.packbits(dynamic_mask).tobytes()).hexdigest()
     fp = fingerprint(images, T_wc, cam_t.K, p, seed, usable, extra)
     model_path = work_dir / f"{prefix}_model.pt"
     ckpt_path = work_dir / f"{prefix}_ckpt.pt"
@@ -327,13 +357,10 @@ def train_depth(images: np.ndarray, T_wc: np.ndarray, camera: Camera, profile: P
             tt = targets[i:i + 32]
             ident[s][tt] = identity_error(pyr[s][tt], [pyr[s][srcs[tt, k]] for k in range(2)], exposure_compensation)
     del full
-    # target_valid per scale: everything but the static region (resized, nearest)
-    keep = {}
-    if static_mask is not None:
-        for s in range(p.num_scales):
-            hs, ws = p.height >> s, p.width >> s
-            m = cv2.resize(np.asarray(static_mask, np.uint8), (ws, hs), interpolation=cv2.INTER_NEAREST) == 0
-            keep[s] = torch.from_numpy(m)[None, None].expand(p.batch, 1, hs, ws)
+    # per scale, the pixels that may enter the photometric loss: not the static region (resized,
+    # nearest) and, per frame, no pixel that a dynamic pixel touches at that scale
+    keep = {s: _loss_pixels(static_mask, dynamic_mask, p.width >> s, p.height >> s)
+            for s in range(p.num_scales)} if static_mask is not None or dynamic_mask is not None else {}
     sfm = _sfm_maps(points_world, T_wc, cam_t, usable) if (points_world is not None and p.sfm_weight > 0) else None
 
     def save_ckpt(step: int, elapsed: float, cpu: float) -> None:
@@ -383,7 +410,9 @@ def train_depth(images: np.ndarray, T_wc: np.ndarray, camera: Camera, profile: P
             src_s = sources if s == 0 else [pyr[s][src_idx[:, k]] for k in range(2)]
             photo, inf = min_reprojection_loss(tgt_s, src_s, 1.0 / disp, Ks[s], T_st, automask=automask, grid=grids[s],
                                                generator=gen, identity=ident[s][idx], exposure=exposure_compensation,
-                                               target_valid=keep.get(s), source_valid=keep.get(s))
+                                               target_valid=_rows(keep.get(s), idx, p.batch),
+                                               source_valid=[_rows(keep.get(s), src_idx[:, k], p.batch)
+                                                             for k in range(2)] if s in keep else None)
             total = total + photo + p.smooth_weight * edge_aware_smoothness(disp, tgt_s) / (2 ** s)
             if sfm is not None and s == 0:
                 total = total + p.sfm_weight * _sfm_loss(1.0 / disp, sfm, idx)
