@@ -243,10 +243,8 @@ def _loss_pixels(static_mask: np.ndarray | None, dynamic_mask: np.ndarray | None
     return torch.from_numpy(keep)[:, None]
 
 
-def _rows(keep: torch.Tensor | None, frames: np.ndarray, batch: int) -> torch.Tensor | None:
+def _rows(keep: torch.Tensor, frames: np.ndarray, batch: int) -> torch.Tensor:
     """The loss pixels of these frames, (batch, 1, h, w)."""
-    if keep is None:
-        return None
     return keep[torch.from_numpy(np.asarray(frames))] if keep.shape[0] > 1 else keep.expand(batch, *keep.shape[1:])
 
 
@@ -410,8 +408,8 @@ def train_depth(images: np.ndarray, T_wc: np.ndarray, camera: Camera, profile: P
             src_s = sources if s == 0 else [pyr[s][src_idx[:, k]] for k in range(2)]
             photo, inf = min_reprojection_loss(tgt_s, src_s, 1.0 / disp, Ks[s], T_st, automask=automask, grid=grids[s],
                                                generator=gen, identity=ident[s][idx], exposure=exposure_compensation,
-                                               target_valid=_rows(keep.get(s), idx, p.batch),
-                                               source_valid=[_rows(keep.get(s), src_idx[:, k], p.batch)
+                                               target_valid=_rows(keep[s], idx, p.batch) if s in keep else None,
+                                               source_valid=[_rows(keep[s], src_idx[:, k], p.batch)
                                                              for k in range(2)] if s in keep else None)
             total = total + photo + p.smooth_weight * edge_aware_smoothness(disp, tgt_s) / (2 ** s)
             if sfm is not None and s == 0:
