@@ -401,6 +401,7 @@ def run_experiment(config_file: str | Path | None = None, profile: str = "fast",
                             + [f"--set {k}={json.dumps(v, separators=(',', ':'))}"
                                for k, v in (profile_overrides or {}).items()]
                             + [f"--only {c}" for c in configs or []]
+                            + ([f"--cache {cache}"] if str(cache) != "experiment_cache" else [])
                             + ([f"--results {results_dir}"] if str(results_dir) != "docs/results" else [])),
         "log": ex.log,
     }

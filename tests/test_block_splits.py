@@ -56,5 +56,6 @@ def test_generate_with_block_splits(tmp_path):
         assert all(len(h) >= 2 for h in held)               # several blocks each ...
         assert min(h.min() for h in held) < frame.max() // 10  # ... from the first half of the drive on
         assert r.meta.config["output"]["split_by"] == "blocks"
+        assert r.attrs["splits"]["split_by"] == "blocks" and "blocks" in r.attrs["splits"]["method"]
     from cloudaug.inspection import validate
     assert validate(out) == []                              # interleaved blocks are valid splits

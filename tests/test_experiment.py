@@ -72,6 +72,7 @@ experiment: {record_frames: 100, episodes: 1, eval_frames: 15, perturbation: [0.
     assert set(out["perturbation"]) == {"ours", "supervised_rgb"}
     assert (tmp_path / "res" / "experiment.md").read_text().count("|") > 20
     assert res["configs"] == out["configs"]
+    assert f"--cache {tmp_path / 'cache'}" in out["command"]          # the command re-runs it
 
 
 def test_train_overrides_are_checked(tmp_path):

@@ -56,7 +56,7 @@ SCHEMA: tuple[ArraySpec, ...] = (
     ArraySpec("sequences/image_size", "int32", ("Q", 2), "px", "(height, width) of the stored frames"),
 ) + tuple(
     ArraySpec(f"splits/{s}", "int64", (s,), "index",
-              f"sample indices of the {s} split (contiguous frame ranges per sequence)")
+              f"sample indices of the {s} split (whole base frames: metadata splits.method says how)")
     for s in SPLIT_NAMES
 )
 

@@ -202,6 +202,13 @@ class RunningChecksum:
         return {"sha256": self.sha.hexdigest(), "chunk_rows": self.rows, "crc32": crcs, "crc32c": crc32cs}
 
 
+SPLIT_METHODS = {      # metadata splits.method, by output.split_by
+    "frames": "contiguous base-frame ranges per sequence, in time order: train, val, test",
+    "sequence": "whole sequences",
+    "blocks": "blocks of output.split_block_frames base frames; the held-out blocks spread over each sequence",
+}
+
+
 def build_metadata(shapes: dict[str, tuple], checksums: dict[str, dict], splits: dict[str, np.ndarray],
                    frame: np.ndarray, sequence: np.ndarray, stats: dict, seq_names: list[str], attrs: dict, *,
                    fmt: str, compression: str, requested_compression: str | None,
@@ -233,7 +240,8 @@ def build_metadata(shapes: dict[str, tuple], checksums: dict[str, dict], splits:
                    "frames": int(shapes["frames/T_wc"][0]),
                    "sequences": int(shapes["sequences/K"][0])},
         "splits": {
-            "method": "contiguous base-frame ranges per sequence, in time order: train, val, test",
+            "method": SPLIT_METHODS.get(out_cfg.get("split_by", "frames"), str(out_cfg.get("split_by"))),
+            "split_by": out_cfg.get("split_by", "frames"),
             "val_fraction": out_cfg.get("val_fraction"),
             "test_fraction": out_cfg.get("test_fraction"),
             "counts": {s: int(len(v)) for s, v in splits.items()},
