@@ -103,11 +103,12 @@ def cmd_depth(args) -> dict:
     d = load_drive(drive)
     prof = get_profile(args.profile, steps=args.steps)
     automask = args.automask == "on"
-    work = Path(args.work) / f"{drive.name}.depth_{args.profile}_{args.automask}_{args.dynamic_mask}"
+    work = Path(args.work) / f"{drive.name}.depth_{args.profile}_{args.automask}_{args.dynamic_mask}_{args.contact_weight}"
     t = time.perf_counter()
     kw: dict = {} if automask else {"automask": False}     # the trainer auto-masks by default
     if args.dynamic_mask == "gt":         # the oracle: the simulator's moving-vehicle pixels
         kw["dynamic_mask"] = d.instances > 0
+        kw["contact_weight"] = args.contact_weight
     res = train_depth(np.stack(d.rgb), d.T_wc, d.camera, prof, work, seed=0, progress=False,
                       time_budget_s=args.time_budget, **kw)
     pred = res.model.predict_batch(np.stack(d.rgb), out_size=(d.camera.width, d.camera.height))
@@ -122,7 +123,7 @@ def cmd_depth(args) -> dict:
 
     # per-frame median scaling is NOT applied: the poses are metric, so is the depth
     row = {"profile": prof.name, "steps": res.info.get("steps"), "automask": automask,
-           "dynamic_mask": args.dynamic_mask, "absrel_all_20m": absrel(valid),
+           "dynamic_mask": args.dynamic_mask, "contact_weight": args.contact_weight, "absrel_all_20m": absrel(valid),
            "absrel_static_20m": absrel(stat), "absrel_vehicles_20m": absrel(veh),
            "vehicle_pixels_20m": int(veh.sum()), "train_s": round(time.perf_counter() - t, 1),
            "used_pixel_fraction": res.info.get("used_pixel_fraction")}
@@ -213,6 +214,8 @@ def main() -> None:
     ap.add_argument("--automask", choices=["on", "off"], default="on")
     ap.add_argument("--dynamic-mask", choices=["none", "gt"], default="none",
                     help="depth: pixels kept out of the photometric loss (gt: the simulator's vehicles, an oracle)")
+    ap.add_argument("--contact-weight", type=float, default=0.0,
+                    help="depth: weight of the ground-contact term on the dynamic pixels (with --dynamic-mask)")
     ap.add_argument("--traffic", type=int, default=10, help="eval: vehicles per episode")
     ap.add_argument("--time-budget", type=float, default=None, help="depth: stop training after this many seconds")
     ap.add_argument("--paper10-modes", default="missing", help="ghosts: fill-in modes (off variants) for the 10 offsets")
@@ -224,7 +227,8 @@ def main() -> None:
     res = {"ghosts": cmd_ghosts, "poses": cmd_poses, "depth": cmd_depth, "render": cmd_render,
            "eval": cmd_eval}[args.step](args)
     key = args.step if args.step != "depth" else f"depth_{args.profile}_automask_{args.automask}" + (
-        f"_dynamic_mask_{args.dynamic_mask}" if args.dynamic_mask != "none" else "")
+        f"_dynamic_mask_{args.dynamic_mask}" if args.dynamic_mask != "none" else "") + (
+        f"_contact_{args.contact_weight:g}" if args.contact_weight > 0 else "")
     if isinstance(res, dict):
         res["wall_s"] = round(time.time() - t, 1)
     merge(Path(args.json), key, res)

@@ -15,6 +15,7 @@ import torch
 from cloudaug import CloudaugError
 from cloudaug.config import DepthConfig
 from cloudaug.depth import DepthModel, depth_metrics, estimate_depth, get_profile, train_depth
+from cloudaug.depth.train import contact_loss, contact_rows
 from cloudaug.depth.losses import min_reprojection_loss, photometric_error, project_to_source, warp
 from cloudaug.depth.sources import camera_height_from_depth
 from cloudaug.geometry import Camera, make_T, pixel_rays, relative_pose, rot_y
@@ -251,6 +252,37 @@ def test_dynamic_pixels_stay_out_of_the_loss(tmp_path):
     assert masked.model.meta["fingerprint"] != plain.model.meta["fingerprint"]
     with pytest.raises(CloudaugError, match="dynamic_mask"):
         train_depth(seq.images, T, seq.camera, prof, tmp_path / "bad", progress=False, dynamic_mask=dyn[:, :16])
+
+
+def test_ground_contact_of_a_box_standing_on_the_road():
+    """A camera 1.5 m above a flat road, a box face 8 m ahead standing on it: its pixels'
+    contact is the road pixel just below the face's bottom edge, whose depth is the face's
+    (a vertical surface has one depth down its column); a run reaching the image's bottom
+    has no contact, and the loss pulls a wrong face depth, never the road's, towards it."""
+    W, H = 128, 96
+    cam = Camera.from_fov(W, H, 90.0)
+    rows = np.arange(H)[:, None] + 0.5 - cam.K[1, 2]
+    with np.errstate(divide="ignore"):
+        road = np.where(rows > 0, 1.5 * cam.K[1, 1] / rows, np.inf) * np.ones((1, W))
+    face = np.zeros((H, W), bool)
+    face[:, 40:80] = (road[:, 40:80] > 8.0)                  # the face hides the road beyond 8 m ...
+    face[: int(cam.K[1, 2]) - 12, 40:80] = False              # ... up to its top (12 px above the horizon)
+    depth = np.where(face, 8.0, road)
+    dyn = face.copy()
+    dyn[:, 100:104] = True                                     # a run down to the image's bottom
+    c = contact_rows(dyn[None])[0]
+    bottom = np.max(np.nonzero(face[:, 60])[0])
+    assert (c[face] == bottom + 1).all() and (c[~dyn] == -1).all() and (c[:, 100:104] == -1).all()
+    assert np.allclose(road[bottom + 1, 60], 8.0, rtol=0.1)   # the contact's road depth is the face's
+    d = torch.tensor(depth, dtype=torch.float32)[None, None].clamp(max=100.0).requires_grad_()
+    wrong = torch.where(torch.from_numpy(face)[None, None], d * 0.5, d)   # the face seen too near
+    loss = contact_loss(wrong, torch.from_numpy(c)[None])
+    loss.backward()
+    assert float(loss.detach()) == pytest.approx(np.log(road[bottom + 1, 60] / 4.0), abs=1e-4)   # |log 4 - log contact|
+    g = d.grad[0, 0].numpy()
+    assert np.abs(g[face]).min() > 0 and (g[~face] == 0).all()
+    right = torch.where(torch.from_numpy(face)[None, None], torch.full_like(d, float(road[bottom + 1, 60])), d)
+    assert float(contact_loss(right.detach(), torch.from_numpy(c)[None])) < 0.01 + 1e-6
 
 
 def test_checkpoints_load_with_weights_only(tmp_path):

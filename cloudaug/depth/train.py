@@ -243,6 +243,28 @@ def _loss_pixels(static_mask: np.ndarray | None, dynamic_mask: np.ndarray | None
     return torch.from_numpy(keep)[:, None]
 
 
+def contact_rows(dynamic: np.ndarray) -> np.ndarray:
+    """(F,h,w) int64: for each dynamic pixel, the row of the first static pixel below its run
+    of dynamic pixels in its column (where the object meets the ground); -1 for static pixels
+    and for runs that reach the image's bottom."""
+    dynamic = np.asarray(dynamic, bool)
+    out = np.full(dynamic.shape, -1, np.int64)
+    below = np.full((dynamic.shape[0], dynamic.shape[2]), -1, np.int64)   # the contact of a dynamic pixel in this row
+    for r in range(dynamic.shape[1] - 1, -1, -1):
+        out[:, r] = np.where(dynamic[:, r], below, -1)
+        below = np.where(dynamic[:, r], below, r)
+    return out
+
+
+def contact_loss(depth: torch.Tensor, rows: torch.Tensor) -> torch.Tensor:
+    """Mean |log depth - log depth at the contact row| (no gradient through the contact) over
+    the pixels with a contact; depth (B,1,h,w), rows (B,h,w) from `contact_rows`."""
+    log_d = depth[:, 0].log()
+    has = rows >= 0
+    ground = torch.gather(log_d, 1, rows.clamp(min=0)).detach()
+    return torch.where(has, (log_d - ground).abs(), torch.zeros_like(log_d)).sum() / has.sum().clamp(min=1)
+
+
 def _rows(keep: torch.Tensor, frames: np.ndarray, batch: int) -> torch.Tensor:
     """The loss pixels of these frames, (batch, 1, h, w)."""
     return keep[torch.from_numpy(np.asarray(frames))] if keep.shape[0] > 1 else keep.expand(batch, *keep.shape[1:])
@@ -253,7 +275,7 @@ def train_depth(images: np.ndarray, T_wc: np.ndarray, camera: Camera, profile: P
                 progress: bool = True, time_budget_s: float | None = None, ckpt_every_s: float = 60.0,
                 prefix: str = "depth", exposure_compensation: bool = False,
                 static_mask: np.ndarray | None = None, automask: bool = True,
-                dynamic_mask: np.ndarray | None = None) -> TrainResult:
+                dynamic_mask: np.ndarray | None = None, contact_weight: float = 0.0) -> TrainResult:
     """Train (or resume, or reuse) a depth network on one posed sequence.
 
     images (F,H,W,3) uint8 RGB, T_wc (F,4,4) metric camera-to-world (rows with non-finite
@@ -267,7 +289,10 @@ def train_depth(images: np.ndarray, T_wc: np.ndarray, camera: Camera, profile: P
     `dynamic_mask` (F,H,W) bool: per frame, pixels that may have moved (other vehicles); they
     are neither a target of the photometric loss nor sampled as a source, so a moving car's
     depth comes from the network's prior (learnt on the static world) and smoothness, not
-    from a static-scene reading of its motion.
+    from a static-scene reading of its motion. `contact_weight` > 0 adds a ground-contact
+    term on them (`contact_rows`): a car stands on the road, and a vertical surface has one
+    depth down its image column, so each dynamic pixel is pulled (L1 on log depth) towards the
+    depth of the static pixel just below its run of dynamic pixels.
     Files in work_dir: `{prefix}_ckpt.pt` (resumable state) and `{prefix}_model.pt`.
     """
     images = np.asarray(images)
@@ -306,6 +331,8 @@ def train_depth(images: np.ndarray, T_wc: np.ndarray, camera: Camera, profile: P
             raise CloudaugError(f"self-supervised depth: dynamic_mask has shape {dynamic_mask.shape}, "
                                 f"the images {images.shape[:3]}")
         extra["dynamic_mask"] = hashlib.sha256(np.packbits(dynamic_mask).tobytes()).hexdigest()
+        if contact_weight > 0:
+            extra["contact_weight"] = str(float(contact_weight))
     fp = fingerprint(images, T_wc, cam_t.K, p, seed, usable, extra)
     model_path = work_dir / f"{prefix}_model.pt"
     ckpt_path = work_dir / f"{prefix}_ckpt.pt"
@@ -359,6 +386,8 @@ def train_depth(images: np.ndarray, T_wc: np.ndarray, camera: Camera, profile: P
     # nearest) and, per frame, no pixel that a dynamic pixel touches at that scale
     keep = {s: _loss_pixels(static_mask, dynamic_mask, p.width >> s, p.height >> s)
             for s in range(p.num_scales)} if static_mask is not None or dynamic_mask is not None else {}
+    contact = (torch.from_numpy(contact_rows(~_loss_pixels(None, dynamic_mask, p.width, p.height)[:, 0].numpy()))
+               if dynamic_mask is not None and contact_weight > 0 else None)
     sfm = _sfm_maps(points_world, T_wc, cam_t, usable) if (points_world is not None and p.sfm_weight > 0) else None
 
     def save_ckpt(step: int, elapsed: float, cpu: float) -> None:
@@ -414,6 +443,8 @@ def train_depth(images: np.ndarray, T_wc: np.ndarray, camera: Camera, profile: P
             total = total + photo + p.smooth_weight * edge_aware_smoothness(disp, tgt_s) / (2 ** s)
             if sfm is not None and s == 0:
                 total = total + p.sfm_weight * _sfm_loss(1.0 / disp, sfm, idx)
+            if contact is not None and s == 0:
+                total = total + contact_weight * contact_loss(1.0 / disp, contact[torch.from_numpy(idx)])
             if s == 0:
                 frac = inf["used_fraction"]
         loss = total / len(outs)
