@@ -244,12 +244,12 @@ def _loss_pixels(static_mask: np.ndarray | None, dynamic_mask: np.ndarray | None
 
 
 def contact_rows(dynamic: np.ndarray) -> np.ndarray:
-    """(F,h,w) int64: for each dynamic pixel, the row of the first static pixel below its run
+    """(F,h,w) int16: for each dynamic pixel, the row of the first static pixel below its run
     of dynamic pixels in its column (where the object meets the ground); -1 for static pixels
     and for runs that reach the image's bottom."""
     dynamic = np.asarray(dynamic, bool)
-    out = np.full(dynamic.shape, -1, np.int64)
-    below = np.full((dynamic.shape[0], dynamic.shape[2]), -1, np.int64)   # the contact of a dynamic pixel in this row
+    out = np.full(dynamic.shape, -1, np.int16)
+    below = np.full((dynamic.shape[0], dynamic.shape[2]), -1, np.int16)   # the contact of a dynamic pixel in this row
     for r in range(dynamic.shape[1] - 1, -1, -1):
         out[:, r] = np.where(dynamic[:, r], below, -1)
         below = np.where(dynamic[:, r], below, r)
@@ -261,7 +261,7 @@ def contact_loss(depth: torch.Tensor, rows: torch.Tensor) -> torch.Tensor:
     the pixels with a contact; depth (B,1,h,w), rows (B,h,w) from `contact_rows`."""
     log_d = depth[:, 0].log()
     has = rows >= 0
-    ground = torch.gather(log_d, 1, rows.clamp(min=0)).detach()
+    ground = torch.gather(log_d, 1, rows.long().clamp(min=0)).detach()
     return torch.where(has, (log_d - ground).abs(), torch.zeros_like(log_d)).sum() / has.sum().clamp(min=1)
 
 
