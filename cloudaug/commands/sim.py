@@ -188,14 +188,14 @@ def eval_cmd(policy, town, episodes, frames, noise, seed, depth, depth_model, as
     elif dashcam_config or lens or hood_mask:
         raise CloudaugError("--dashcam-config, --lens and --hood-mask need --camera dashcam")
     frames = 135 if frames is None else frames
+    from cloudaug.sim.vehicle import VehicleParams, has_dx_output, steer_for_vehicle
     gain = None                                    # a policy that steers directly has none
     if steering != "dataset":
-        from cloudaug.sim.vehicle import VehicleParams, steer_for_vehicle
         if steer_for_vehicle(pol, kw.get("params") or VehicleParams()):
             gain = "vehicle"
         elif steering == "vehicle":
             raise CloudaugError(f"--steering vehicle needs a PointNet model (a Δx output), not {policy}")
-    elif hasattr(getattr(pol, "inner", pol), "for_vehicle"):
+    elif has_dx_output(pol):
         gain = "dataset"
     res = evaluate(pol, town=t, episodes=episodes, frames=frames, noise=noise, seed=seed, traffic=traffic, **kw)
     res["policy"], res["steering"] = policy, gain

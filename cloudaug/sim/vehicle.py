@@ -98,14 +98,18 @@ def camera_pose(state: VehicleState, p: VehicleParams) -> np.ndarray:
     return T
 
 
+def has_dx_output(policy) -> bool:
+    """A model policy with a Δx output (a Steerer, or one a DashcamPolicy wraps), which the
+    vehicle's geometry can turn into a steering angle; an RGB policy steers directly."""
+    return hasattr(getattr(policy, "inner", policy), "for_vehicle")
+
+
 def steer_for_vehicle(policy, p: VehicleParams) -> bool:
-    """Make a model policy with a Δx output (a Steerer, or one a DashcamPolicy wraps) steer
-    atan(W·κ) for this vehicle's wheelbase, camera position and limit; False if it has
-    none (an RGB policy steers directly)."""
-    inner = getattr(policy, "inner", policy)
-    if not hasattr(inner, "for_vehicle"):
+    """Make a policy with a Δx output steer atan(W·κ) for this vehicle's wheelbase, camera
+    position and limit; False if it has none."""
+    if not has_dx_output(policy):
         return False
-    inner.for_vehicle(p.wheelbase, p.cam_forward, p.max_steer)
+    getattr(policy, "inner", policy).for_vehicle(p.wheelbase, p.cam_forward, p.max_steer)
     return True
 
 
