@@ -7,7 +7,7 @@ expert and straight drivers beside them, on any towns and traffic, with bootstra
         --towns town01,town02 --traffic 10 --json docs/results/traffic_closed_loop.json
 
 Every model drives every unseen start of each town (`cloudaug.sim.evaluate`, self-supervised
-depth); the summary is the two-level bootstrap over models (seeds) and starts
+depth, or the simulator's with `--depth gt`); the summary is the two-level bootstrap over models (seeds) and starts
 (`cloudaug/stats.py`). The expert (pure pursuit of the route with its true pose) and
 `straight` show what the towns and the traffic allow: with traffic a lateral controller
 cannot brake, so collisions with cars ahead bound every policy, the expert's too.
@@ -22,21 +22,27 @@ import numpy as np
 
 from cloudaug.model import load_policy
 from cloudaug.sim import evaluate
+from cloudaug.sim.vehicle import VehicleParams, steer_for_vehicle
 from cloudaug.stats import bootstrap_summary
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--models", type=Path, nargs="+", required=True)
-    ap.add_argument("--depth-model", type=Path, required=True)
+    ap.add_argument("--depth", choices=["selfsup", "gt"], default="selfsup", help="run-time depth")
+    ap.add_argument("--depth-model", type=Path, default=None, help="the self-supervised network (--depth selfsup)")
     ap.add_argument("--towns", default="town01,town02")
+    ap.add_argument("--steering", choices=["vehicle", "dataset"], default="vehicle",
+                    help="Δx to steering: the simulated car's geometry (as `cloudaug experiment`) or the dataset's alpha")
     ap.add_argument("--traffic", type=int, default=0)
     ap.add_argument("--frames", type=int, default=135)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--json", type=Path, default=None)
     a = ap.parse_args()
-    out: dict = {"models": [str(m) for m in a.models], "depth_model": str(a.depth_model), "traffic": a.traffic,
-                 "frames": a.frames, "seed": a.seed, "towns": {}}
+    if a.depth == "selfsup" and a.depth_model is None:
+        ap.error("--depth selfsup needs --depth-model")
+    out: dict = {"models": [str(m) for m in a.models], "depth": a.depth, "depth_model": str(a.depth_model),
+                 "steering": a.steering, "traffic": a.traffic, "frames": a.frames, "seed": a.seed, "towns": {}}
     for town in a.towns.split(","):
         res: dict = {}
         for name in ("expert", "straight"):
@@ -44,11 +50,14 @@ def main() -> None:
             res[name] = {"mean": r["ratio_on_lane"], "collisions": sum(e["collision"] for e in r["episodes"])}
         runs = []
         for m in a.models:
-            policy = load_policy(m, depth="selfsup", depth_model=a.depth_model, seed=a.seed)
+            policy = load_policy(m, depth=a.depth, depth_model=a.depth_model, seed=a.seed)
+            if a.steering == "vehicle":
+                steer_for_vehicle(policy, VehicleParams())
             runs.append(evaluate(policy, town=town, frames=a.frames, seed=a.seed, traffic=a.traffic,
                                  keep_paths=False)["episodes"])
         res["models"] = {**bootstrap_summary(np.array([[e["ratio_on_lane"] for e in r] for r in runs])),
-                         "collisions": [sum(e["collision"] for e in r) for r in runs]}
+                         "collisions": [sum(e["collision"] for e in r) for r in runs],
+                         "collisions_with_vehicles": [sum(bool(e.get("collision_vehicle")) for e in r) for r in runs]}
         out["towns"][town] = res
         print(town, json.dumps({k: v["mean"] for k, v in res.items()}), flush=True)
     text = json.dumps(out, indent=2)
