@@ -8,7 +8,7 @@ default docs/results/traffic.json), so the steps can run one at a time:
     nice -n 10 .venv/bin/python scripts/traffic_results.py ghosts /tmp/trd/clutter01_t10
     nice -n 10 .venv/bin/python scripts/traffic_results.py poses /tmp/trd/clutter01_t10 /tmp/trd/clutter01_t0
     nice -n 10 .venv/bin/python scripts/traffic_results.py depth /tmp/trd/clutter01_t10 --time-budget 1500 \
-        [--automask off] [--dynamic-mask gt]
+        [--automask off] [--dynamic-mask gt [--contact-weight W]]
     nice -n 10 .venv/bin/python scripts/traffic_results.py render /tmp/trd/clutter01_t10
     nice -n 10 .venv/bin/python scripts/traffic_results.py eval clutter01 town02
     .venv/bin/cloudaug experiment --config datasets/traffic.yaml --profile fast --only ours \
