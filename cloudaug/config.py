@@ -114,6 +114,9 @@ class CloudsConfig:
     # drop points higher than this above the camera centre (m, along the camera's -y; negative =
     # below it): keeps the road, its markings and kerbs and cuts façades (docs/user_guide.md)
     ceiling_m: float | None = ranged(None, ge=-50, le=50, since="0.2")
+    # no points from moving objects (other cars): pixels that the frames before contradict,
+    # judged from depth and ego-motion alone (cloudaug/moving.py), in generation and at run time
+    drop_moving: bool = option(False, since="0.2")
 
 
 @dataclass

@@ -57,22 +57,36 @@ def input_fingerprint(path: Path, calibration: str | None = None) -> str:
 MAX_UNUSABLE_FRAME_FRACTION = 0.1
 
 
-def edge_clouds(seq: Sequence, depth, cfg: Config, store_path: Path, progress: bool = True) -> tuple[CloudStore, list[int]]:
-    """Per-frame edge clouds (camera frame, within max_depth, none from the static region),
-    written frame by frame to a CloudStore in the work folder, so a long drive's clouds
-    never sit in memory whole."""
+def edge_clouds(seq: Sequence, depth, cfg: Config, store_path: Path, progress: bool = True,
+                T_wc: np.ndarray | None = None) -> tuple[CloudStore, list[int], float | None]:
+    """Per-frame edge clouds (camera frame, within max_depth, none from the static region,
+    none from moving objects with clouds.drop_moving: needs the poses T_wc), written frame by
+    frame to a CloudStore in the work folder, so a long drive's clouds never sit in memory
+    whole. Also returns the share of valid depth pixels dropped as moving (None when off)."""
+    from cloudaug.moving import MovingFilter
     store = CloudStore(store_path)
     sizes = []
-    static = getattr(seq, "static_mask", None)     # the car's hood (frames.mask): never in a cloud
+    hood = getattr(seq, "static_mask", None)       # the car's hood (frames.mask): never in a cloud
+    moving = MovingFilter(seq.camera) if cfg.clouds.drop_moving else None
+    if moving is not None and T_wc is None:
+        raise ValueError("clouds.drop_moving needs the drive's poses")
+    n_moving = n_valid = 0
     try:
         for i in tqdm(range(len(seq)), desc="clouds", unit="frame", disable=not progress):
-            c = frame_cloud(depth[i], seq.images[i], seq.camera, cfg.clouds, static)
+            d, static = depth[i], hood
+            if moving is not None:
+                assert T_wc is not None
+                m = moving.mask(d, T_wc[i])
+                n_moving += int(m.sum())
+                n_valid += int((d > 0).sum())
+                static = m if hood is None else (m | hood)
+            c = frame_cloud(d, seq.images[i], seq.camera, cfg.clouds, static)
             store.append(c)
             sizes.append(len(c))
     except BaseException:
         store.close().remove()
         raise
-    return store.close(), sizes
+    return store.close(), sizes, (n_moving / max(n_valid, 1) if moving is not None else None)
 
 
 def check_frame_clouds(sizes: list[int], depth, cfg: Config, what: str) -> dict:
@@ -277,9 +291,12 @@ def prepare_drive(item: tuple[int, str, str, str, bool], cfg: Config) -> Prepare
         if "self_calibration" in q_poses:      # the poses' lens check undistorted the frames
             q_frames["self_calibration"] = q_poses.pop("self_calibration")
         depth, q_depth = _depth_stage(seq, T_wc, points_world, cfg, work, progress)
-        clouds, sizes = edge_clouds(seq, depth, cfg, work / f"clouds-{os.getpid()}-{index:03d}.f32", progress)
+        clouds, sizes, moving_share = edge_clouds(seq, depth, cfg, work / f"clouds-{os.getpid()}-{index:03d}.f32",
+                                                  progress, T_wc)
         try:
             q_clouds = check_frame_clouds(sizes, depth, cfg, path)
+            if moving_share is not None:
+                q_clouds["moving_pixel_share"] = round(moving_share, 5)
         except CloudaugError:
             clouds.remove()
             raise

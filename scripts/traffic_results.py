@@ -11,6 +11,7 @@ default docs/results/traffic.json), so the steps can run one at a time:
         [--automask off] [--dynamic-mask gt [--contact-weight W]]
     nice -n 10 .venv/bin/python scripts/traffic_results.py render /tmp/trd/clutter01_t10
     nice -n 10 .venv/bin/python scripts/traffic_results.py eval clutter01 town02
+    nice -n 10 .venv/bin/python scripts/traffic_results.py moving /tmp/trd/clutter01_t10 --depth-model DEPTH_MODEL
     .venv/bin/cloudaug experiment --config datasets/traffic.yaml --profile fast --only ours \
         --results docs/results/traffic_experiment
     .venv/bin/python scripts/traffic_results.py summary /tmp/trd/clutter01_t10
@@ -22,7 +23,8 @@ drive, ATE against gt/poses.txt. depth: the self-supervised trainer (default pro
 poses) on the drive, AbsRel within 20 m on all pixels and on vehicle pixels
 (gt/instances > 0). render: ms per frame of the renderer with and without the traffic.
 eval: the closed loop (20 starts x 135 frames) of the built-in drivers with and without
-traffic (the argument names towns).
+traffic (the argument names towns). moving: the moving-object filter's share of vehicle and
+static pixels dropped (clouds.drop_moving).
 """
 from __future__ import annotations
 
@@ -177,6 +179,39 @@ def cmd_eval(args) -> dict:
     return out
 
 
+def cmd_moving(args) -> dict:
+    """The moving-object filter (cloudaug/moving.py, earlier frames only, GT poses) against the
+    simulator's vehicle masks, on every frame, with GT depth and with a self-supervised depth
+    network's (--depth-model): the share of moving-vehicle pixels within 20 m it drops, and
+    of static pixels within 20 m."""
+    from cloudaug.moving import MovingFilter
+    from cloudaug.sim.ghosts import load_drive
+    d = load_drive(args.drives[0])
+    sources = {"gt": d.depth}
+    if args.depth_model:
+        from cloudaug.depth import DepthModel
+        sources["selfsup"] = DepthModel.load(args.depth_model).predict_batch(
+            np.stack(d.rgb), out_size=(d.camera.width, d.camera.height))
+    out: dict = {"drive": str(args.drives[0]), "frames": len(d.rgb), "depth_model": args.depth_model}
+    for name, depth in sources.items():
+        f = MovingFilter(d.camera)
+        caught = vehicle = dropped = static = 0
+        ms = []
+        for i in range(len(depth)):
+            t = time.perf_counter()
+            m = f.mask(depth[i], d.T_wc[i])
+            ms.append(1e3 * (time.perf_counter() - t))
+            valid = (d.depth[i] > 0) & (d.depth[i] <= 20.0) & (depth[i] > 0) & (depth[i] <= 20.0)
+            veh = valid & (d.instances[i] > 0)
+            caught, vehicle = caught + int((m & veh).sum()), vehicle + int(veh.sum())
+            dropped, static = dropped + int((m & valid & ~veh).sum()), static + int((valid & ~veh).sum())
+        out[name] = {"vehicle_pixels_dropped": round(caught / max(vehicle, 1), 4),
+                     "static_pixels_dropped": round(dropped / max(static, 1), 4),
+                     "vehicle_pixels_20m": vehicle, "ms_per_frame_median": round(float(np.median(ms)), 1)}
+        print(name, out[name], flush=True)
+    return out
+
+
 def cmd_summary(args) -> None:
     """The issue's four keys at the top level of the JSON, from the steps' figures."""
     path = Path(args.json)
@@ -203,7 +238,7 @@ def cmd_summary(args) -> None:
 
 def main() -> None:
     ap = argparse.ArgumentParser()
-    ap.add_argument("step", choices=["ghosts", "poses", "depth", "render", "eval", "summary"])
+    ap.add_argument("step", choices=["ghosts", "poses", "depth", "render", "eval", "moving", "summary"])
     ap.add_argument("drives", nargs="+")
     ap.add_argument("--json", default=str(ROOT / "docs" / "results" / "traffic.json"))
     ap.add_argument("--experiment", default=str(ROOT / "docs" / "results" / "traffic_experiment" / "experiment.json"),
@@ -217,6 +252,7 @@ def main() -> None:
     ap.add_argument("--contact-weight", type=float, default=0.0,
                     help="depth: weight of the ground-contact term on the dynamic pixels (with --dynamic-mask)")
     ap.add_argument("--traffic", type=int, default=10, help="eval: vehicles per episode")
+    ap.add_argument("--depth-model", default=None, help="moving: a self-supervised depth network of the drive")
     ap.add_argument("--time-budget", type=float, default=None, help="depth: stop training after this many seconds")
     ap.add_argument("--paper10-modes", default="missing", help="ghosts: fill-in modes (off variants) for the 10 offsets")
     args = ap.parse_args()
@@ -225,7 +261,7 @@ def main() -> None:
         return
     t = time.time()
     res = {"ghosts": cmd_ghosts, "poses": cmd_poses, "depth": cmd_depth, "render": cmd_render,
-           "eval": cmd_eval}[args.step](args)
+           "eval": cmd_eval, "moving": cmd_moving}[args.step](args)
     key = args.step if args.step != "depth" else f"depth_{args.profile}_automask_{args.automask}" + (
         f"_dynamic_mask_{args.dynamic_mask}" if args.dynamic_mask != "none" else "") + (
         f"_contact_{args.contact_weight:g}" if args.contact_weight > 0 else "")

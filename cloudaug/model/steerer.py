@@ -109,11 +109,15 @@ class Steerer:
         # self-supervised depth they get a depth like any pixel, and their edges would put
         # points the net never saw in training (DashcamPolicy sets it)
         self.static: np.ndarray | None = None
+        # clouds.drop_moving: the frames before, to find moving objects by (cloudaug/moving.py)
+        self.moving: Any = None
 
     def reset(self) -> None:
-        """Start of an episode (called by cloudaug.sim.evaluate): re-seed the resampling."""
+        """Start of an episode (called by cloudaug.sim.evaluate): re-seed the resampling,
+        forget the frames the moving-object filter judges by."""
         self.rng = np.random.default_rng(self.seed)
         self.last = {}
+        self.moving = None
 
     # ------------------------------------------------------------------ construction
     @classmethod
@@ -171,8 +175,11 @@ class Steerer:
             d = cv2.resize(d, (rgb.shape[1], rgb.shape[0]), interpolation=cv2.INTER_NEAREST)
         return d * np.float32(self.depth_scale)
 
-    def cloud(self, rgb: np.ndarray, depth: np.ndarray | None = None) -> tuple[np.ndarray, int]:
-        """The model's input: (num_points, 3) float32 camera-frame cloud and n_valid."""
+    def cloud(self, rgb: np.ndarray, depth: np.ndarray | None = None,
+              T_wc: np.ndarray | None = None) -> tuple[np.ndarray, int]:
+        """The model's input: (num_points, 3) float32 camera-frame cloud and n_valid. A model
+        trained with clouds.drop_moving needs every frame's camera pose T_wc (odometry is
+        enough: only the motion between frames counts), frames in driving order."""
         from cloudaug.clouds import frame_cloud, resample
 
         rgb = as_uint8_rgb(rgb)
@@ -198,6 +205,15 @@ class Steerer:
             cam = cam.scaled(fw, fh)
             if static is not None:
                 static = cv2.resize(static.astype(np.uint8), (fw, fh), interpolation=cv2.INTER_NEAREST) > 0
+        if self.clouds_cfg.drop_moving:
+            if T_wc is None:
+                raise CloudaugError("this model's clouds drop moving objects (clouds.drop_moving), which needs "
+                                    "the camera pose of every frame: pass T_wc")
+            from cloudaug.moving import MovingFilter
+            if self.moving is None or not self.moving.same_camera(cam):
+                self.moving = MovingFilter(cam)
+            m = self.moving.mask(d, T_wc)
+            static = m if static is None else (m | static)
         pts = frame_cloud(d, rgb, cam, self.clouds_cfg, static)
         return resample(pts, self.num_points, self.rng)
 
@@ -232,7 +248,7 @@ class Steerer:
         return float(np.clip(raw, -self.max_steer_rad, self.max_steer_rad))
 
     def __call__(self, rgb: np.ndarray, depth: np.ndarray | None = None, T_wc: np.ndarray | None = None) -> float:
-        pts, n_valid = self.cloud(rgb, depth)
+        pts, n_valid = self.cloud(rgb, depth, T_wc)
         # nothing seen (no edges within max_depth): keep straight
         dx = self.predict_dx(pts) if n_valid > 0 else 0.0
         self.last = {"dx": dx, "curvature": self.curvature(dx), "steer": self.steering(dx), "n_valid": int(n_valid)}
