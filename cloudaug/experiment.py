@@ -293,18 +293,26 @@ def _check_towns(prof: ExperimentProfile) -> ExperimentProfile:
 def run_experiment(config_file: str | Path | None = None, profile: str = "fast", cache: str | Path = "experiment_cache",
                    results_dir: str | Path = "docs/results", progress: bool = True,
                    configs: list[str] | None = None, profile_overrides: dict | None = None) -> dict:
-    """`profile_overrides` (e.g. {"episodes": None}) apply after the file's experiment section."""
+    """`profile_overrides` (e.g. {"episodes": None}) apply after the file's experiment section;
+    keys starting with "dataset." (e.g. "dataset.clouds.drop_moving") after its dataset section."""
     if profile not in PROFILES:
         raise CloudaugError(f"unknown experiment profile {profile!r} (choose from {', '.join(PROFILES)})")
     dataset_values, file_overrides = load_experiment_file(config_file)
+    dataset_flat = flatten_config(dataset_values)
+    setting_overrides = {}
+    for k, v in (profile_overrides or {}).items():
+        if k.startswith("dataset."):
+            dataset_flat[k.removeprefix("dataset.")] = v
+        else:
+            setting_overrides[k] = v
     prof = PROFILES[profile]
     fields = {f.name for f in dataclasses.fields(prof)}
-    for where, given in ((f"{config_file}: experiment section", file_overrides), ("--set", profile_overrides or {})):
+    for where, given in ((f"{config_file}: experiment section", file_overrides), ("--set", setting_overrides)):
         unknown = sorted(set(given) - fields)
         if unknown:
             raise CloudaugError(f"{where}: unknown setting(s) {', '.join(unknown)} "
                                 f"(settings: {', '.join(sorted(fields))})")
-    overrides: dict[str, Any] = {**file_overrides, **(profile_overrides or {})}
+    overrides: dict[str, Any] = {**file_overrides, **setting_overrides}
     as_fields: dict[str, Any] = {k: tuple(v) if isinstance(v, list) else v for k, v in overrides.items()}
     prof = dataclasses.replace(prof, **as_fields)
     prof = _check_towns(prof)
@@ -333,7 +341,11 @@ def run_experiment(config_file: str | Path | None = None, profile: str = "fast",
             raise CloudaugError(f"unknown configuration(s) {', '.join(unknown)}")
     chosen = [c for c in prof.configs if not configs or c in configs]
     rgb_chosen = [c for c in RGB_CONFIGS if not configs or c in configs]
-    ex = Experiment(prof, flatten_config(dataset_values), Path(cache), progress=progress)
+    try:
+        load_config(values=dataset_flat)            # a bad dataset field fails before any recording
+    except ConfigError as e:
+        raise CloudaugError(f"{config_file or 'experiment'}: dataset section / --set dataset.*: {e}") from None
+    ex = Experiment(prof, dataset_flat, Path(cache), progress=progress)
     ex.cache.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
 

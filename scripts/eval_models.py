@@ -6,6 +6,9 @@ expert and straight drivers beside them, on any towns and traffic, with bootstra
         --depth-model experiment_cache/work/train-*/depth/depth_model.pt \
         --towns town01,town02 --traffic 10 --json docs/results/traffic_closed_loop.json
 
+`--oracle-vehicle-mask` hands each model a perfect vehicle filter (no cloud point from a
+pixel the simulator's instance mask gives to a vehicle): what a filter could buy at best.
+
 Every model drives every unseen start of each town (`cloudaug.sim.evaluate`, self-supervised
 depth, or the simulator's with `--depth gt`); the summary is the two-level bootstrap over models (seeds) and starts
 (`cloudaug/stats.py`). The expert (pure pursuit of the route with its true pose) and
@@ -17,13 +20,41 @@ from __future__ import annotations
 import argparse
 import json
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 from cloudaug.model import load_policy
-from cloudaug.sim import evaluate
+from cloudaug.sim import build_town, evaluate
 from cloudaug.sim.vehicle import VehicleParams, steer_for_vehicle
 from cloudaug.stats import bootstrap_summary
+
+
+class InstanceView:
+    """The pinhole renderer that keeps each frame's vehicle pixels (the simulator's truth)."""
+
+    def __init__(self, town):
+        from cloudaug.sim.render import Renderer
+        self.town, self.renderer, self.vehicles = town, Renderer(town), None
+
+    def render(self, T_wc, boxes=None):
+        rgb, depth, instances = self.renderer.render_traffic(T_wc, boxes)
+        self.vehicles = instances > 0
+        return rgb, depth
+
+
+class WithoutVehicles:
+    """A Steerer that gets no cloud point from the view's vehicle pixels."""
+
+    def __init__(self, steerer, view: InstanceView):
+        self.steerer, self.view, self.name = steerer, view, "without_vehicles"
+
+    def reset(self):
+        self.steerer.reset()
+
+    def __call__(self, rgb, depth=None, T_wc=None):
+        self.steerer.static = self.view.vehicles
+        return self.steerer(rgb, depth, T_wc)
 
 
 def main() -> None:
@@ -37,12 +68,15 @@ def main() -> None:
     ap.add_argument("--traffic", type=int, default=0)
     ap.add_argument("--frames", type=int, default=135)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--oracle-vehicle-mask", action="store_true",
+                    help="no cloud point from the simulator's vehicle pixels (a perfect filter)")
     ap.add_argument("--json", type=Path, default=None)
     a = ap.parse_args()
     if a.depth == "selfsup" and a.depth_model is None:
         ap.error("--depth selfsup needs --depth-model")
     out: dict = {"models": [str(m) for m in a.models], "depth": a.depth, "depth_model": str(a.depth_model),
-                 "steering": a.steering, "traffic": a.traffic, "frames": a.frames, "seed": a.seed, "towns": {}}
+                 "steering": a.steering, "traffic": a.traffic, "oracle_vehicle_mask": a.oracle_vehicle_mask,
+                 "frames": a.frames, "seed": a.seed, "towns": {}}
     for town in a.towns.split(","):
         res: dict = {}
         for name in ("expert", "straight"):
@@ -53,8 +87,10 @@ def main() -> None:
             policy = load_policy(m, depth=a.depth, depth_model=a.depth_model, seed=a.seed)
             if a.steering == "vehicle":
                 steer_for_vehicle(policy, VehicleParams())
-            runs.append(evaluate(policy, town=town, frames=a.frames, seed=a.seed, traffic=a.traffic,
-                                 keep_paths=False)["episodes"])
+            view = InstanceView(build_town(town)) if a.oracle_vehicle_mask else None
+            driver: Any = WithoutVehicles(policy, view) if view else policy
+            runs.append(evaluate(driver, town=view.town if view else town, frames=a.frames, seed=a.seed,
+                                 traffic=a.traffic, keep_paths=False, view=view)["episodes"])
         res["models"] = {**bootstrap_summary(np.array([[e["ratio_on_lane"] for e in r] for r in runs])),
                          "collisions": [sum(e["collision"] for e in r) for r in runs],
                          "collisions_with_vehicles": [sum(bool(e.get("collision_vehicle")) for e in r) for r in runs]}

@@ -46,6 +46,29 @@ def test_experiment_file_errors(tmp_path):
         run_experiment(None, "fast", tmp_path / "cache", tmp_path / "res", profile_overrides={"epsiodes": 2})
     with pytest.raises(CloudaugError, match="unknown experiment profile"):
         run_experiment(None, "huge", tmp_path / "cache", tmp_path / "res")
+    with pytest.raises(CloudaugError, match="dataset.*bogus"):
+        run_experiment(None, "fast", tmp_path / "cache", tmp_path / "res",
+                       profile_overrides={"dataset.clouds.bogus": 1})
+    assert not (tmp_path / "cache").exists()          # refused before recording anything
+
+
+def test_set_dataset_fields_override_the_files_dataset_section(tmp_path, monkeypatch):
+    from cloudaug.experiment import Experiment
+    seen: dict = {}
+
+    class Recorded(Exception):
+        pass
+
+    def record(self, *a, **k):
+        seen.update(self.dataset_values, episodes=self.profile.episodes)
+        raise Recorded
+    monkeypatch.setattr(Experiment, "record", record)
+    p = tmp_path / "e.yaml"
+    p.write_text("dataset: {clouds: {max_depth: 15.0, drop_moving: true}}\n")
+    with pytest.raises(Recorded):
+        run_experiment(p, "fast", tmp_path / "cache", tmp_path / "res", progress=False,
+                       profile_overrides={"dataset.clouds.drop_moving": False, "episodes": 2})
+    assert seen["clouds.drop_moving"] is False and seen["clouds.max_depth"] == 15.0 and seen["episodes"] == 2
 
 
 @pytest.mark.slow

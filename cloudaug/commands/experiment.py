@@ -15,7 +15,8 @@ import click
 @click.option("--results", type=click.Path(path_type=Path), default=Path("docs/results"), show_default=True)
 @click.option("--only", multiple=True, help="Run only these configurations (repeatable), e.g. --only ours.")
 @click.option("--set", "settings", multiple=True, metavar="FIELD=VALUE",
-              help="Override a profile setting (repeatable), e.g. --set episodes=null (every start).")
+              help="Override a profile setting (repeatable), e.g. --set episodes=null (every start), "
+                   "or a dataset field, e.g. --set dataset.clouds.drop_moving=false.")
 @click.option("--quiet", is_flag=True)
 def experiment_cmd(config_file, profile, cache, results, only, settings, quiet):
     """Run the paper's comparison table end to end in the built-in simulator."""
