@@ -6,6 +6,8 @@ expert and straight drivers beside them, on any towns and traffic, with bootstra
         --depth-model experiment_cache/work/train-*/depth/depth_model.pt \
         --towns town01,town02 --traffic 10 --json docs/results/traffic_closed_loop.json
 
+`--drop-moving` applies the moving-object filter at run time (cloudaug/moving.py, as
+clouds.drop_moving) to models whose training clouds did not have it.
 `--oracle-vehicle-mask` hands each model a perfect vehicle filter (no cloud point from a
 pixel the simulator's instance mask gives to a vehicle): what a filter could buy at best.
 
@@ -18,6 +20,7 @@ cannot brake, so collisions with cars ahead bound every policy, the expert's too
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 from pathlib import Path
 from typing import Any
@@ -68,6 +71,8 @@ def main() -> None:
     ap.add_argument("--traffic", type=int, default=0)
     ap.add_argument("--frames", type=int, default=135)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--drop-moving", action="store_true",
+                    help="the moving-object filter at run time whatever the model was trained with")
     ap.add_argument("--oracle-vehicle-mask", action="store_true",
                     help="no cloud point from the simulator's vehicle pixels (a perfect filter)")
     ap.add_argument("--json", type=Path, default=None)
@@ -76,6 +81,7 @@ def main() -> None:
         ap.error("--depth selfsup needs --depth-model")
     out: dict = {"models": [str(m) for m in a.models], "depth": a.depth, "depth_model": str(a.depth_model),
                  "steering": a.steering, "traffic": a.traffic, "oracle_vehicle_mask": a.oracle_vehicle_mask,
+                 "drop_moving": a.drop_moving,
                  "frames": a.frames, "seed": a.seed, "towns": {}}
     for town in a.towns.split(","):
         res: dict = {}
@@ -87,6 +93,9 @@ def main() -> None:
             policy = load_policy(m, depth=a.depth, depth_model=a.depth_model, seed=a.seed)
             if a.steering == "vehicle":
                 steer_for_vehicle(policy, VehicleParams())
+            if a.drop_moving:
+                steerer: Any = policy
+                steerer.clouds_cfg = dataclasses.replace(steerer.clouds_cfg, drop_moving=True)
             view = InstanceView(build_town(town)) if a.oracle_vehicle_mask else None
             driver: Any = WithoutVehicles(policy, view) if view else policy
             runs.append(evaluate(driver, town=view.town if view else town, frames=a.frames, seed=a.seed,
