@@ -112,6 +112,18 @@ def depth_segments(depth: np.ndarray, jump_rel: float = DYN_JUMP_REL) -> np.ndar
     return connected_components(g, directed=False)[1].reshape(H, W)
 
 
+def nearest_depth(depth: np.ndarray, r: int = DYN_WINDOW) -> np.ndarray:
+    """The nearest valid depth in each pixel's (2r+1)^2 window; inf where none (sky)."""
+    H, W = depth.shape
+    d = np.where(depth > 0, depth, np.inf).astype(np.float32)
+    pad = np.pad(d, r, mode="constant", constant_values=np.inf)
+    near = np.full((H, W), np.inf, np.float32)
+    for dv in range(2 * r + 1):
+        for du in range(2 * r + 1):
+            np.minimum(near, pad[dv:dv + H, du:du + W], out=near)
+    return near
+
+
 def static_mask(points_a: np.ndarray, a: int, T_wc: np.ndarray, depth: np.ndarray, cam: Camera) -> np.ndarray:
     """(M,) bool: which points of frame a (in a's camera frame) no neighbouring frame
     contradicts (see DYN_* above). T_wc (F, 4, 4), depth (F, H, W) dense z-depth, 0 = none."""
@@ -134,12 +146,7 @@ def static_mask(points_a: np.ndarray, a: int, T_wc: np.ndarray, depth: np.ndarra
         ok &= (u >= 0) & (u <= W - 1) & (v >= 0) & (v <= H - 1)
         if not ok.any():
             continue
-        d = np.where(depth[n] > 0, depth[n], np.inf).astype(np.float32)
-        pad = np.pad(d, r, mode="constant", constant_values=np.inf)
-        near = np.full((H, W), np.inf, np.float32)
-        for dv in range(2 * r + 1):
-            for du in range(2 * r + 1):
-                np.minimum(near, pad[dv:dv + H, du:du + W], out=near)
+        near = nearest_depth(depth[n], r)
         i = np.flatnonzero(ok)
         front = near[v[i].astype(np.int64), u[i].astype(np.int64)]
         keep[i[front > z[i] * (1 + DYN_REL_TOL) + DYN_ABS_TOL]] = False

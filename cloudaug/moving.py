@@ -12,7 +12,9 @@ z-depth and camera poses), two tests find what moved:
                   pixel there is flagged (a car ahead that drives away from us, or at our
                   speed, was nearer at k's time; what t sees where it was is farther).
 
-Each test allows z (1 + REL_TOL) + ABS_TOL. Past frames are picked by how far the camera
+Each test allows z (1 + tol) + ABS_TOL, tol = REL_TOL or, where the pair's depth maps
+disagree more (self-supervised depth), NOISE_SIGMAS robust standard deviations of their
+log depth ratio. Past frames are picked by how far the camera
 travelled (BASELINES_M: the latest frame at least that far behind), not by frame count, so
 30 fps video and the simulator's 10 Hz get the same geometry; a stopped camera tests
 nothing. Object level: the frame's depth is cut into surfaces at depth jumps
@@ -53,18 +55,6 @@ def pick_past(centres: np.ndarray, now: np.ndarray, baselines: Sequence[float] =
     return sorted(picked)
 
 
-def _nearest(depth: np.ndarray, r: int = 1) -> np.ndarray:
-    """The nearest valid depth in each pixel's (2r+1)^2 window; inf where none (sky)."""
-    H, W = depth.shape
-    d = np.where(depth > 0, depth, np.inf).astype(np.float32)
-    pad = np.pad(d, r, mode="constant", constant_values=np.inf)
-    near = np.full((H, W), np.inf, np.float32)
-    for dv in range(2 * r + 1):
-        for du in range(2 * r + 1):
-            np.minimum(near, pad[dv:dv + H, du:du + W], out=near)
-    return near
-
-
 def _sampled_points(depth: np.ndarray, cam: Camera, stride: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Camera-frame points of the valid pixels on a stride grid, and their (v, u)."""
     v, u = np.mgrid[0:depth.shape[0]:stride, 0:depth.shape[1]:stride]
@@ -103,7 +93,7 @@ def moving_mask(depth: np.ndarray, T_wc: np.ndarray, past: Sequence[tuple[np.nda
                 cam: Camera, stride: int = STRIDE) -> np.ndarray:
     """(H, W) bool: the pixels of frame t (dense z-depth `depth`, pose `T_wc`) on objects that
     moved, judged from `past` [(depth_k, T_wc_k), ...] (pick them with `pick_past`)."""
-    from cloudaug.fill_in import depth_segments
+    from cloudaug.fill_in import depth_segments, nearest_depth
     H, W = depth.shape
     if (cam.width, cam.height) != (W, H):
         raise ValueError(f"moving_mask: depth is {W}x{H}, the camera {cam.width}x{cam.height}")
@@ -112,14 +102,14 @@ def moving_mask(depth: np.ndarray, T_wc: np.ndarray, past: Sequence[tuple[np.nda
     if not past:
         return failed
     P_t, v_t, u_t = _sampled_points(depth, cam, stride)
-    near_t = _nearest(depth)
+    near_t = nearest_depth(depth, 1)
     for depth_k, T_k in past:
         if depth_k.shape != (H, W):
             raise ValueError(f"moving_mask: a past depth map is {depth_k.shape[1]}x{depth_k.shape[0]}, not {W}x{H}")
         # approaching: t's points where k saw through them
         Q = transform_points(relative_pose(T_k, T_wc), P_t)
         v, u, ok = _project(Q, cam)
-        bad = ok & _beyond(_nearest(depth_k)[v, u], Q[:, 2], ok)
+        bad = ok & _beyond(nearest_depth(depth_k, 1)[v, u], Q[:, 2], ok)
         tested[v_t[ok], u_t[ok]] = True
         failed[v_t[bad], u_t[bad]] = True
         # receding: k's points where t sees through them flag t's pixel there
@@ -143,15 +133,12 @@ def moving_mask(depth: np.ndarray, T_wc: np.ndarray, past: Sequence[tuple[np.nda
 
 
 class MovingFilter:
-    """The run-time side: feed frames in driving order (`mask(depth, T_wc)`), get each one's
-    moving pixels from the frames before it. `reset()` between episodes."""
+    """Feed one drive's (or episode's) frames in driving order (`mask(depth, T_wc)`), get
+    each one's moving pixels from the frames before it."""
 
     def __init__(self, cam: Camera):
         self.cam = cam
         self.history: list[tuple[np.ndarray, np.ndarray]] = []
-
-    def reset(self) -> None:
-        self.history = []
 
     def same_camera(self, cam: Camera) -> bool:
         return (cam.width, cam.height) == (self.cam.width, self.cam.height) and np.allclose(cam.K, self.cam.K)

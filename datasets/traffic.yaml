@@ -1,13 +1,16 @@
 # Ours with traffic (issue 17): trained on a drive with moving vehicles, driven among them
 # (cloudaug experiment --config datasets/traffic.yaml --only ours).
-# The dataset section is paper.yaml's with the dynamic-point fill-in. The training drive is
-# clutter01 (town01's roads with parked cars, poles, trees and signs), 300 frames with 10
-# moving vehicles; every closed-loop episode has 10 of its own, and touching one is a
-# collision that ends the episode.
+# The dataset section is paper.yaml's with the dynamic-point fill-in and the moving-object
+# filter. The training drive is clutter01 (town01's roads with parked cars, poles, trees and
+# signs), 300 frames with 10 moving vehicles; every closed-loop episode has 10 of its own,
+# and touching one is a collision that ends the episode.
 dataset:
   seed: 0
   clouds:
     max_depth: 20.0
+    # no points from moving vehicles in any cloud, in training and at run time (cloudaug/moving.py;
+    # docs/results/traffic.md). --set dataset.clouds.drop_moving=false is the run without it
+    drop_moving: true
   trajectories:
     num: 10
     min_offset: -2.0

@@ -13,7 +13,9 @@ default docs/results/traffic.json), so the steps can run one at a time:
     nice -n 10 .venv/bin/python scripts/traffic_results.py eval clutter01 town02
     nice -n 10 .venv/bin/python scripts/traffic_results.py moving /tmp/trd/clutter01_t10 --depth-model DEPTH_MODEL
     .venv/bin/cloudaug experiment --config datasets/traffic.yaml --profile fast --only ours \
-        --results docs/results/traffic_experiment
+        --results docs/results/traffic_experiment_drop_moving
+    .venv/bin/cloudaug experiment --config datasets/traffic.yaml --profile fast --only ours \
+        --set dataset.clouds.drop_moving=false --results docs/results/traffic_experiment
     .venv/bin/python scripts/traffic_results.py summary /tmp/trd/clutter01_t10
 
 ghosts: cloudaug.sim.ghosts over every 5th base frame from frame 10, GT poses and depth,
@@ -224,16 +226,17 @@ def cmd_summary(args) -> None:
     js["ghost_points_pct"] = ghosts.get("missing_static", {}).get("ghost_pct")
     js["ghost_points_pct_handling_off"] = ghosts.get("missing", {}).get("ghost_pct")
     # ours in the closed loop with traffic: `cloudaug experiment --config datasets/traffic.yaml
-    # --only ours --results docs/results/traffic_experiment` (trained on a clutter01 drive with
-    # 10 vehicles), its clutter01 cell: the town01 with parked cars and moving vehicles
-    exp = Path(args.experiment)
-    cell = (json.loads(exp.read_text())["configs"]["ours"].get("town01:clutter=2", {}).get("selfsup")
-            if exp.is_file() else None)
-    js["ratio_on_lane"] = cell["mean"] if cell else None
-    js["ratio_on_lane_ci95"] = cell["ci95"] if cell else None
+    # --only ours` (trained on a clutter01 drive with 10 vehicles) with and without the moving-object
+    # filter, its clutter01 cell: the town01 with parked cars and moving vehicles
+    for key, exp in (("ratio_on_lane", Path(args.experiment)),
+                     ("ratio_on_lane_moving_filter_off", Path(args.experiment_filter_off))):
+        cell = (json.loads(exp.read_text())["configs"]["ours"].get("town01:clutter=2", {}).get("selfsup")
+                if exp.is_file() else None)
+        js[key] = cell["mean"] if cell else None
+        js[f"{key}_ci95"] = cell["ci95"] if cell else None
     path.write_text(json.dumps(js, indent=2) + "\n")
     print({k: js[k] for k in ("ate_pct_of_path", "depth_absrel_vehicles", "ghost_points_pct",
-                              "ghost_points_pct_handling_off", "ratio_on_lane")})
+                              "ghost_points_pct_handling_off", "ratio_on_lane", "ratio_on_lane_moving_filter_off")})
 
 
 def main() -> None:
@@ -241,8 +244,12 @@ def main() -> None:
     ap.add_argument("step", choices=["ghosts", "poses", "depth", "render", "eval", "moving", "summary"])
     ap.add_argument("drives", nargs="+")
     ap.add_argument("--json", default=str(ROOT / "docs" / "results" / "traffic.json"))
-    ap.add_argument("--experiment", default=str(ROOT / "docs" / "results" / "traffic_experiment" / "experiment.json"),
+    ap.add_argument("--experiment", default=str(ROOT / "docs" / "results" / "traffic_experiment_drop_moving"
+                                                / "experiment.json"),
                     help="summary: the traffic experiment's results (ratio_on_lane)")
+    ap.add_argument("--experiment-filter-off", default=str(ROOT / "docs" / "results" / "traffic_experiment"
+                                                           / "experiment.json"),
+                    help="summary: the same without the moving-object filter (ratio_on_lane_moving_filter_off)")
     ap.add_argument("--work", default="/tmp/trd/work")
     ap.add_argument("--profile", default="default")
     ap.add_argument("--steps", type=int, default=None)
