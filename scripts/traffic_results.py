@@ -186,8 +186,7 @@ def cmd_moving(args) -> dict:
     simulator's vehicle masks, on every frame, with GT depth and with a self-supervised depth
     network's (--depth-model): the share of moving-vehicle pixels within 20 m it drops, and
     of static pixels within 20 m."""
-    from cloudaug.moving import MovingFilter
-    from cloudaug.sim.ghosts import load_drive
+    from cloudaug.sim.ghosts import load_drive, moving_filter_stats
     d = load_drive(args.drives[0])
     sources = {"gt": d.depth}
     if args.depth_model:
@@ -196,20 +195,7 @@ def cmd_moving(args) -> dict:
             np.stack(d.rgb), out_size=(d.camera.width, d.camera.height))
     out: dict = {"drive": str(args.drives[0]), "frames": len(d.rgb), "depth_model": args.depth_model}
     for name, depth in sources.items():
-        f = MovingFilter(d.camera)
-        caught = vehicle = dropped = static = 0
-        ms = []
-        for i in range(len(depth)):
-            t = time.perf_counter()
-            m = f.mask(depth[i], d.T_wc[i])
-            ms.append(1e3 * (time.perf_counter() - t))
-            valid = (d.depth[i] > 0) & (d.depth[i] <= 20.0) & (depth[i] > 0) & (depth[i] <= 20.0)
-            veh = valid & (d.instances[i] > 0)
-            caught, vehicle = caught + int((m & veh).sum()), vehicle + int(veh.sum())
-            dropped, static = dropped + int((m & valid & ~veh).sum()), static + int((valid & ~veh).sum())
-        out[name] = {"vehicle_pixels_dropped": round(caught / max(vehicle, 1), 4),
-                     "static_pixels_dropped": round(dropped / max(static, 1), 4),
-                     "vehicle_pixels_20m": vehicle, "ms_per_frame_median": round(float(np.median(ms)), 1)}
+        out[name] = moving_filter_stats(d, depth)
         print(name, out[name], flush=True)
     return out
 

@@ -110,16 +110,9 @@ def test_ghost_test_flags_a_point_off_every_surface(traffic_drive):
 def test_moving_filter_finds_the_vehicles_from_earlier_frames(traffic_drive):
     """The run-time filter (cloudaug/moving.py: earlier frames only) against the simulator's
     instance masks: most moving-vehicle pixels within 20 m go, few static ones."""
-    from cloudaug.moving import MovingFilter
+    from cloudaug.sim.ghosts import moving_filter_stats
     d, _ = traffic_drive
-    f = MovingFilter(d.camera)
-    caught = vehicle = dropped = static = 0
-    for i in range(len(d.depth)):
-        m = f.mask(d.depth[i], d.T_wc[i])
-        valid = (d.depth[i] > 0) & (d.depth[i] <= 20.0)
-        veh = valid & (d.instances[i] > 0)
-        caught, vehicle = caught + int((m & veh).sum()), vehicle + int(veh.sum())
-        dropped, static = dropped + int((m & valid & ~veh).sum()), static + int((valid & ~veh).sum())
-    assert vehicle > 100_000                        # the drive has vehicles within 20 m
-    assert caught / vehicle > 0.8                   # measured 0.85
-    assert dropped / static < 0.05                  # measured 0.029
+    st = moving_filter_stats(d)
+    assert st["vehicle_pixels_20m"] > 100_000        # the drive has vehicles within 20 m
+    assert st["vehicle_pixels_dropped"] > 0.8         # measured 0.85
+    assert st["static_pixels_dropped"] < 0.05         # measured 0.029

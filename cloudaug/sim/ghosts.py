@@ -152,3 +152,29 @@ def reference_ghosts(d: SimDrive, bases, tol: float = GHOST_TOL_M, clouds: list 
         n += len(P)
         g += int(m.sum())
     return 100.0 * g / max(n, 1)
+
+
+def moving_filter_stats(d: SimDrive, depth: np.ndarray | None = None, max_depth: float = 20.0) -> dict:
+    """The moving-object filter (cloudaug/moving.py, earlier frames only) over the whole drive
+    with its GT poses and `depth` (default its GT depth), against the instance masks: the share
+    of moving-vehicle pixels within max_depth it drops, of static ones, and ms per frame."""
+    import time
+
+    from cloudaug.moving import MovingFilter
+    if d.instances is None:
+        raise CloudaugError("the filter's figures need a recording with traffic (gt/instances)")
+    depth = d.depth if depth is None else depth
+    f = MovingFilter(d.camera)
+    caught = vehicle = dropped = static = 0
+    ms = []
+    for i in range(len(depth)):
+        t = time.perf_counter()
+        m = f.mask(depth[i], d.T_wc[i])
+        ms.append(1e3 * (time.perf_counter() - t))
+        valid = (d.depth[i] > 0) & (d.depth[i] <= max_depth) & (depth[i] > 0) & (depth[i] <= max_depth)
+        veh = valid & (d.instances[i] > 0)
+        caught, vehicle = caught + int((m & veh).sum()), vehicle + int(veh.sum())
+        dropped, static = dropped + int((m & valid & ~veh).sum()), static + int((valid & ~veh).sum())
+    return {"vehicle_pixels_dropped": round(caught / max(vehicle, 1), 4),
+            "static_pixels_dropped": round(dropped / max(static, 1), 4),
+            "vehicle_pixels_20m": vehicle, "ms_per_frame_median": round(float(np.median(ms)), 1)}
