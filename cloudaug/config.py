@@ -77,6 +77,7 @@ DepthScale = Literal["median_sfm", "camera_height", "none"]
 Format = Literal["zarr", "hdf5"]
 Compression = Literal["auto", "zstd", "blosc", "blosc-zstd", "gzip", "lzf", "none"]
 SplitBy = Literal["frames", "sequence", "blocks"]
+MovingFrames = Literal["past", "past_and_future"]
 
 MAX_OFFSET_M = 50.0         # |lateral offset| beyond this is no lane-keeping perturbation
 
@@ -117,6 +118,10 @@ class CloudsConfig:
     # no points from moving objects (other cars): pixels that the frames before contradict,
     # judged from depth and ego-motion alone (cloudaug/moving.py), in generation and at run time
     drop_moving: bool = option(False, since="0.2")
+    # which frames judge a frame in generation: "past" (what the car has while it drives: the
+    # Steerer's test) or "past_and_future" (a recorded drive has both; the base clouds of the
+    # training data come out cleaner). The closed loop always uses the past alone.
+    moving_frames: MovingFrames = option("past", since="0.2")
 
 
 @dataclass

@@ -157,3 +157,18 @@ class MovingFilter:
         start = int(far[-1]) if len(far) else 0
         self.history = self.history[max(start, len(self.history) - MAX_HISTORY):]
         return m
+
+
+def future_masks(depth, T_wc: np.ndarray, cam: Camera, progress: bool = False) -> np.ndarray:
+    """(F, H, ceil(W/8)) uint8, bit-packed along W (np.unpackbits(..., axis=-1, count=W)): each
+    frame's moving pixels judged from the frames after it, i.e. the filter run over the drive
+    backwards. Only a recorded drive has them; OR-ed with the forward (past) masks this is
+    the two-sided test generation may use (clouds.moving_frames)."""
+    from tqdm import tqdm
+    n = len(depth)
+    H, W = np.shape(depth[0])
+    out = np.zeros((n, H, (W + 7) // 8), np.uint8)
+    f = MovingFilter(cam)
+    for i in tqdm(range(n - 1, -1, -1), desc="moving (future frames)", unit="frame", disable=not progress):
+        out[i] = np.packbits(f.mask(depth[i], T_wc[i]), axis=-1)
+    return out

@@ -60,16 +60,19 @@ MAX_UNUSABLE_FRAME_FRACTION = 0.1
 def edge_clouds(seq: Sequence, depth, cfg: Config, store_path: Path, progress: bool = True,
                 T_wc: np.ndarray | None = None) -> tuple[CloudStore, list[int], float | None]:
     """Per-frame edge clouds (camera frame, within max_depth, none from the static region,
-    none from moving objects with clouds.drop_moving: needs the poses T_wc), written frame by
+    none from moving objects with clouds.drop_moving: needs the poses T_wc; judged from the
+    frames before, and after with clouds.moving_frames "past_and_future"), written frame by
     frame to a CloudStore in the work folder, so a long drive's clouds never sit in memory
     whole. Also returns the share of valid depth pixels dropped as moving (None when off)."""
-    from cloudaug.moving import MovingFilter
+    from cloudaug.moving import MovingFilter, future_masks
     store = CloudStore(store_path)
     sizes = []
     hood = getattr(seq, "static_mask", None)       # the car's hood (frames.mask): never in a cloud
     moving = MovingFilter(seq.camera) if cfg.clouds.drop_moving else None
     if moving is not None and T_wc is None:
         raise ValueError("clouds.drop_moving needs the drive's poses")
+    future = (future_masks(depth, T_wc, seq.camera, progress)
+              if moving is not None and cfg.clouds.moving_frames == "past_and_future" else None)
     n_moving = n_valid = 0
     try:
         for i in tqdm(range(len(seq)), desc="clouds", unit="frame", disable=not progress):
@@ -77,6 +80,8 @@ def edge_clouds(seq: Sequence, depth, cfg: Config, store_path: Path, progress: b
             if moving is not None:
                 assert T_wc is not None
                 m = moving.mask(d, T_wc[i])
+                if future is not None:
+                    m |= np.unpackbits(future[i], axis=-1, count=m.shape[1]).astype(bool)
                 n_moving += int(m.sum())
                 n_valid += int((d > 0).sum())
                 static = m if hood is None else (m | hood)

@@ -175,3 +175,30 @@ def test_generation_and_run_time_drop_the_same_points(tmp_path):
     pts = st.cloud(rgb, depths[-1], poses[-1])[0]
     on_car = (np.abs(pts[:, 0]) < 1.0) & (pts[:, 2] > 7.5) & (pts[:, 2] < 8.5) & (pts[:, 1] < GROUND_Y - 0.3)
     assert not on_car.any()
+
+
+def test_future_frames_judge_the_first_frame_too(tmp_path):
+    """The first frame has no past: the run-time (past-only) test keeps the car ahead in it;
+    a recorded drive's later frames find it (clouds.moving_frames: past_and_future), and
+    the two-sided generation keeps every static pixel of a static scene."""
+    from cloudaug.moving import future_masks
+    from cloudaug.pipeline import edge_clouds
+    depths, poses, rgb = _car_drive()
+    fut = future_masks(np.stack(depths), np.stack(poses), CAM)
+    first = np.unpackbits(fut[0], axis=-1, count=CAM.width).astype(bool)
+    px = _box_pixels(depths[0], _render(0.0, []))
+    assert px.sum() > 100 and first[px].mean() > 0.95
+    assert not np.unpackbits(fut[-1], axis=-1).any()          # the last frame has no future
+
+    clouds = CloudsConfig(drop_moving=True, edge_filter=False, max_depth=20.0, num_points=1 << 16)
+    seq = type("Seq", (), {"images": [rgb] * len(depths), "camera": CAM, "__len__": lambda s: len(depths)})()
+
+    def sizes(moving_frames, d=depths):
+        cfg = replace(Config(), clouds=replace(clouds, moving_frames=moving_frames))
+        return edge_clouds(seq, np.stack(d), cfg, tmp_path / f"{moving_frames}{len(d)}.f32", progress=False,
+                           T_wc=np.stack(poses))[1]
+    past, both = sizes("past"), sizes("past_and_future")
+    assert both[0] < past[0] - 0.9 * px.sum()
+    assert all(b <= p for b, p in zip(both, past))
+    static, _ = _drive(lambda k, z: [(0.8, 2.8, -0.5, GROUND_Y, 12.0, 16.0)])
+    assert sizes("past_and_future", static) == sizes("past", static) == [int((d <= 20.0).sum()) for d in static]
