@@ -72,7 +72,7 @@ def edge_clouds(seq: Sequence, depth, cfg: Config, store_path: Path, progress: b
     if moving is not None and T_wc is None:
         raise ValueError("clouds.drop_moving needs the drive's poses")
     future = (future_masks(depth, T_wc, seq.camera, progress)
-              if moving is not None and cfg.clouds.moving_frames == "past_and_future" else None)
+              if T_wc is not None and moving is not None and cfg.clouds.moving_frames == "past_and_future" else None)
     n_moving = n_valid = 0
     try:
         for i in tqdm(range(len(seq)), desc="clouds", unit="frame", disable=not progress):
