@@ -100,6 +100,20 @@ def cmd_poses(args) -> dict:
     return out
 
 
+def detected_moving(d, depth_model: str | None) -> np.ndarray:
+    """(F,H,W) bool: the two-sided moving-object filter (earlier and later frames, GT poses)
+    on the depth of a first self-supervised network trained on the drive."""
+    from cloudaug.depth import DepthModel
+    from cloudaug.moving import MovingFilter, future_masks
+    if not depth_model:
+        raise SystemExit("--dynamic-mask detected needs --depth-model (the first network)")
+    depth = DepthModel.load(depth_model).predict_batch(np.stack(d.rgb), out_size=(d.camera.width, d.camera.height))
+    later = future_masks(depth, d.T_wc, d.camera)
+    f = MovingFilter(d.camera)
+    return np.stack([f.mask(depth[i], d.T_wc[i]) | np.unpackbits(later[i], axis=-1, count=depth.shape[2]).astype(bool)
+                     for i in range(len(depth))])
+
+
 def cmd_depth(args) -> dict:
     from cloudaug.depth.train import get_profile, train_depth
     from cloudaug.sim.ghosts import load_drive
@@ -112,6 +126,9 @@ def cmd_depth(args) -> dict:
     kw: dict = {} if automask else {"automask": False}     # the trainer auto-masks by default
     if args.dynamic_mask == "gt":         # the oracle: the simulator's moving-vehicle pixels
         kw["dynamic_mask"] = d.instances > 0
+    elif args.dynamic_mask == "detected":   # what the pipeline could do: the moving-object filter
+        kw["dynamic_mask"] = detected_moving(d, args.depth_model)   # on a first network's depth
+    if "dynamic_mask" in kw:
         kw["contact_weight"] = args.contact_weight
     res = train_depth(np.stack(d.rgb), d.T_wc, d.camera, prof, work, seed=0, progress=False,
                       time_budget_s=args.time_budget, **kw)
@@ -197,6 +214,9 @@ def cmd_moving(args) -> dict:
     for name, depth in sources.items():
         out[name] = moving_filter_stats(d, depth)
         print(name, out[name], flush=True)
+        # the two-sided test generation may use (clouds.moving_frames: past_and_future)
+        out[f"{name}_past_and_future"] = moving_filter_stats(d, depth, future=True)
+        print(f"{name}_past_and_future", out[f"{name}_past_and_future"], flush=True)
     return out
 
 
@@ -240,12 +260,14 @@ def main() -> None:
     ap.add_argument("--profile", default="default")
     ap.add_argument("--steps", type=int, default=None)
     ap.add_argument("--automask", choices=["on", "off"], default="on")
-    ap.add_argument("--dynamic-mask", choices=["none", "gt"], default="none",
-                    help="depth: pixels kept out of the photometric loss (gt: the simulator's vehicles, an oracle)")
+    ap.add_argument("--dynamic-mask", choices=["none", "gt", "detected"], default="none",
+                    help="depth: pixels kept out of the photometric loss (gt: the simulator's vehicles, an "
+                         "oracle; detected: the two-sided moving-object filter on --depth-model's depth)")
     ap.add_argument("--contact-weight", type=float, default=0.0,
                     help="depth: weight of the ground-contact term on the dynamic pixels (with --dynamic-mask)")
     ap.add_argument("--traffic", type=int, default=10, help="eval: vehicles per episode")
-    ap.add_argument("--depth-model", default=None, help="moving: a self-supervised depth network of the drive")
+    ap.add_argument("--depth-model", default=None,
+                    help="moving, depth --dynamic-mask detected: a self-supervised depth network of the drive")
     ap.add_argument("--time-budget", type=float, default=None, help="depth: stop training after this many seconds")
     ap.add_argument("--paper10-modes", default="missing", help="ghosts: fill-in modes (off variants) for the 10 offsets")
     args = ap.parse_args()

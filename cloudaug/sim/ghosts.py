@@ -154,16 +154,19 @@ def reference_ghosts(d: SimDrive, bases, tol: float = GHOST_TOL_M, clouds: list 
     return 100.0 * g / max(n, 1)
 
 
-def moving_filter_stats(d: SimDrive, depth: np.ndarray | None = None, max_depth: float = 20.0) -> dict:
-    """The moving-object filter (cloudaug/moving.py, earlier frames only) over the whole drive
-    with its GT poses and `depth` (default its GT depth), against the instance masks: the share
-    of moving-vehicle pixels within max_depth it drops, of static ones, and ms per frame."""
+def moving_filter_stats(d: SimDrive, depth: np.ndarray | None = None, max_depth: float = 20.0,
+                        future: bool = False) -> dict:
+    """The moving-object filter (cloudaug/moving.py, earlier frames only, or with `future`
+    later frames too) over the whole drive with its GT poses and `depth` (default its GT
+    depth), against the instance masks: the share of moving-vehicle pixels within max_depth it
+    drops, of static ones, and ms per frame (the forward pass; the backward one costs the same)."""
     import time
 
-    from cloudaug.moving import MovingFilter
+    from cloudaug.moving import MovingFilter, future_masks
     if d.instances is None:
         raise CloudaugError("the filter's figures need a recording with traffic (gt/instances)")
     depth = d.depth if depth is None else depth
+    later = future_masks(depth, d.T_wc, d.camera) if future else None
     f = MovingFilter(d.camera)
     caught = vehicle = dropped = static = 0
     ms = []
@@ -171,6 +174,8 @@ def moving_filter_stats(d: SimDrive, depth: np.ndarray | None = None, max_depth:
         t = time.perf_counter()
         m = f.mask(depth[i], d.T_wc[i])
         ms.append(1e3 * (time.perf_counter() - t))
+        if later is not None:
+            m |= np.unpackbits(later[i], axis=-1, count=m.shape[1]).astype(bool)
         valid = (d.depth[i] > 0) & (d.depth[i] <= max_depth) & (depth[i] > 0) & (depth[i] <= max_depth)
         veh = valid & (d.instances[i] > 0)
         caught, vehicle = caught + int((m & veh).sum()), vehicle + int(veh.sum())
