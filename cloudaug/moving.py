@@ -25,6 +25,7 @@ ends do not). Flagged pixels go too, dilated by one sampling step.
 from __future__ import annotations
 
 from collections.abc import Sequence
+from typing import NamedTuple
 
 import numpy as np
 
@@ -89,43 +90,66 @@ def _beyond(seen: np.ndarray, z: np.ndarray, ok: np.ndarray) -> np.ndarray:
     return seen > z * (1 + tol) + ABS_TOL
 
 
+class View(NamedTuple):
+    """One frame as the tests use it, computed once per frame (a frame is judged against up
+    to len(BASELINES_M) later ones): its depth, pose, sampled camera-frame points (and their
+    pixels) and the nearest depth in each pixel's 3x3 window."""
+    depth: np.ndarray
+    T_wc: np.ndarray
+    points: np.ndarray
+    v: np.ndarray
+    u: np.ndarray
+    near: np.ndarray
+
+
+def view(depth: np.ndarray, T_wc: np.ndarray, cam: Camera, stride: int = STRIDE) -> View:
+    from cloudaug.fill_in import nearest_depth
+    depth = np.asarray(depth, np.float32)
+    P, v, u = _sampled_points(depth, cam, stride)
+    return View(depth, np.asarray(T_wc, np.float64), P, v, u, nearest_depth(depth, 1))
+
+
 def moving_mask(depth: np.ndarray, T_wc: np.ndarray, past: Sequence[tuple[np.ndarray, np.ndarray]],
                 cam: Camera, stride: int = STRIDE) -> np.ndarray:
     """(H, W) bool: the pixels of frame t (dense z-depth `depth`, pose `T_wc`) on objects that
     moved, judged from `past` [(depth_k, T_wc_k), ...] (pick them with `pick_past`)."""
-    from cloudaug.fill_in import depth_segments, nearest_depth
-    H, W = depth.shape
+    H, W = np.shape(depth)
     if (cam.width, cam.height) != (W, H):
         raise ValueError(f"moving_mask: depth is {W}x{H}, the camera {cam.width}x{cam.height}")
+    for depth_k, _ in past:
+        if np.shape(depth_k) != (H, W):
+            raise ValueError(f"moving_mask: a past depth map is {np.shape(depth_k)[1]}x{np.shape(depth_k)[0]}, "
+                             f"not {W}x{H}")
+    return _moving_mask(view(depth, T_wc, cam, stride), [view(d, T, cam, stride) for d, T in past], cam, stride)
+
+
+def _moving_mask(now: View, past: Sequence[View], cam: Camera, stride: int) -> np.ndarray:
+    from cloudaug.fill_in import depth_segments
+    H, W = now.depth.shape
     failed = np.zeros((H, W), bool)
     tested = np.zeros((H, W), bool)
     if not past:
         return failed
-    P_t, v_t, u_t = _sampled_points(depth, cam, stride)
-    near_t = nearest_depth(depth, 1)
-    for depth_k, T_k in past:
-        if depth_k.shape != (H, W):
-            raise ValueError(f"moving_mask: a past depth map is {depth_k.shape[1]}x{depth_k.shape[0]}, not {W}x{H}")
+    for k in past:
         # approaching: t's points where k saw through them
-        Q = transform_points(relative_pose(T_k, T_wc), P_t)
+        Q = transform_points(relative_pose(k.T_wc, now.T_wc), now.points)
         v, u, ok = _project(Q, cam)
-        bad = ok & _beyond(nearest_depth(depth_k, 1)[v, u], Q[:, 2], ok)
-        tested[v_t[ok], u_t[ok]] = True
-        failed[v_t[bad], u_t[bad]] = True
+        bad = ok & _beyond(k.near[v, u], Q[:, 2], ok)
+        tested[now.v[ok], now.u[ok]] = True
+        failed[now.v[bad], now.u[bad]] = True
         # receding: k's points where t sees through them flag t's pixel there
-        P_k, _, _ = _sampled_points(depth_k, cam, stride)
-        Q = transform_points(relative_pose(T_wc, T_k), P_k)
+        Q = transform_points(relative_pose(now.T_wc, k.T_wc), k.points)
         v, u, ok = _project(Q, cam)
-        bad = ok & _beyond(near_t[v, u], Q[:, 2], ok)
+        bad = ok & _beyond(now.near[v, u], Q[:, 2], ok)
         tested[v[ok], u[ok]] = True
         failed[v[bad], u[bad]] = True
     if not failed.any():
         return failed
-    lab = depth_segments(depth)
+    lab = depth_segments(now.depth)
     n_tested = np.bincount(lab[tested], minlength=lab.max() + 1)
     n_failed = np.bincount(lab[failed], minlength=lab.max() + 1)
     bad_seg = (n_failed > 0) & (n_failed >= SEGMENT_SHARE * np.maximum(n_tested, 1))
-    moving = bad_seg[lab] & (depth > 0)
+    moving = bad_seg[lab] & (now.depth > 0)
     if stride > 1:                  # the sparse flags cover their sampling cell
         import cv2
         failed = cv2.dilate(failed.astype(np.uint8), np.ones((stride + 1, stride + 1), np.uint8)) > 0
@@ -138,7 +162,7 @@ class MovingFilter:
 
     def __init__(self, cam: Camera):
         self.cam = cam
-        self.history: list[tuple[np.ndarray, np.ndarray]] = []
+        self.history: list[View] = []
 
     def same_camera(self, cam: Camera) -> bool:
         return (cam.width, cam.height) == (self.cam.width, self.cam.height) and np.allclose(cam.K, self.cam.K)
@@ -147,12 +171,15 @@ class MovingFilter:
         T = np.asarray(T_wc, np.float64)
         if not np.all(np.isfinite(T)):         # an unposed frame: nothing to judge it by
             return np.zeros(np.shape(depth), bool)
-        centres = np.array([Tk[:3, 3] for _, Tk in self.history]).reshape(-1, 3)
-        past = [self.history[i] for i in pick_past(centres, T[:3, 3])]
-        m = moving_mask(depth, T, past, self.cam)
-        self.history.append((np.asarray(depth, np.float32), T))
+        if np.shape(depth) != (self.cam.height, self.cam.width):
+            raise ValueError(f"moving_mask: depth is {np.shape(depth)[1]}x{np.shape(depth)[0]}, "
+                             f"the camera {self.cam.width}x{self.cam.height}")
+        now = view(depth, T, self.cam)
+        centres = np.array([k.T_wc[:3, 3] for k in self.history]).reshape(-1, 3)
+        m = _moving_mask(now, [self.history[i] for i in pick_past(centres, T[:3, 3])], self.cam, STRIDE)
+        self.history.append(now)
         # keep the frames that may still be picked: the latest beyond the largest baseline and after
-        c = np.array([Tk[:3, 3] for _, Tk in self.history])
+        c = np.array([k.T_wc[:3, 3] for k in self.history])
         far = np.flatnonzero(np.linalg.norm(c - T[:3, 3], axis=1) >= max(BASELINES_M))
         start = int(far[-1]) if len(far) else 0
         self.history = self.history[max(start, len(self.history) - MAX_HISTORY):]
