@@ -32,7 +32,7 @@ import numpy as np
 from cloudaug.commands.sim import _dashcam_eval, _load_policy, _town_choice
 from cloudaug.labels import delta_x
 from cloudaug.sim.render import DEFAULT_CAMERA, Renderer
-from cloudaug.sim.vehicle import PurePursuit, Vehicle, VehicleParams
+from cloudaug.sim.vehicle import VehicleParams, expert_lap, lap_frames
 
 
 STRETCHES = (("left bend", lambda t: t < -0.3), ("straight", lambda t: np.abs(t) <= 0.3),
@@ -96,22 +96,18 @@ def main() -> None:
     inner.output = "dx"
     L = float(inner.lookahead_m)
     route = town.route(a.route)
-    veh, expert = Vehicle.on_route(route, 0.0, p), PurePursuit(route, p)
-    frames = int(route.length / (p.speed * p.dt))
     if hasattr(view, "reset"):                       # the dash-cam's exposure track
-        view.reset(0, frames)
+        view.reset(0, lap_frames(route, p))
     inner.reset()
     true, pred, junction, hint = [], [], [], None
-    for i in range(frames):
-        if i % a.every == 0:
-            T = veh.camera_pose()
-            rgb, depth = view.render(T)
-            seg, s, _ = route.project(np.array([[veh.state.x, veh.state.y]]), hint)
-            hint = int(seg[0])
-            true.append(lane_centre_dx(route, float(s[0]), L, T, p))
-            pred.append(float(pol(rgb, depth * a.depth_scale if a.depth == "gt" else None, T)))
-            junction.append(bool(town.in_junction(np.array([[veh.state.x, veh.state.y]]))[0]))
-        veh.step(expert(veh.state))
+    for _, veh in expert_lap(route, p, a.every):
+        T = veh.camera_pose()
+        rgb, depth = view.render(T)
+        seg, s, _ = route.project(np.array([[veh.state.x, veh.state.y]]), hint)
+        hint = int(seg[0])
+        true.append(lane_centre_dx(route, float(s[0]), L, T, p))
+        pred.append(float(pol(rgb, depth * a.depth_scale if a.depth == "gt" else None, T)))
+        junction.append(bool(town.in_junction(np.array([[veh.state.x, veh.state.y]]))[0]))
     t, q, jn = np.array(true), np.array(pred), np.array(junction)
     out: dict = {"model": str(a.model), "town": town.name, "route": a.route, "depth": a.depth, "depth_scale": a.depth_scale,
                  "frames": len(t), "lookahead_m": L,

@@ -25,27 +25,24 @@ from cloudaug.depth import DepthModel
 from cloudaug.depth.sources import camera_height_from_depth
 from cloudaug.sim.render import DEFAULT_CAMERA, Renderer
 from cloudaug.sim.town import build_town
-from cloudaug.sim.vehicle import PurePursuit, Vehicle, VehicleParams
+from cloudaug.sim.vehicle import VehicleParams, expert_lap
 
 
 def town_scale(depth_model: DepthModel, town_name: str, depth_scale: float, every: int, max_depth: float) -> dict:
     town = build_town(town_name)
     p, view = VehicleParams(), Renderer(town, DEFAULT_CAMERA)
     route = town.route("loop_cw")
-    veh, expert = Vehicle.on_route(route, 0.0, p), PurePursuit(route, p)
     true_scale, height_scale = [], []
-    for i in range(int(route.length / (p.speed * p.dt))):
-        if i % every == 0:
-            rgb, depth = view.render(veh.camera_pose())
-            d = np.asarray(depth_model.predict(rgb), np.float32)
-            if d.shape != depth.shape:
-                d = cv2.resize(d, depth.shape[::-1], interpolation=cv2.INTER_NEAREST)
-            d = d * np.float32(depth_scale)
-            ok = np.isfinite(depth) & (depth > 0) & (depth < max_depth) & (d > 0)
-            true_scale.append(float(np.median(depth[ok] / d[ok])))
-            h = camera_height_from_depth(d, DEFAULT_CAMERA, seed=i)
-            height_scale.append(np.nan if h is None else p.cam_height / h)
-        veh.step(expert(veh.state))
+    for i, veh in expert_lap(route, p, every):
+        rgb, depth = view.render(veh.camera_pose())
+        d = np.asarray(depth_model.predict(rgb), np.float32)
+        if d.shape != depth.shape:
+            d = cv2.resize(d, depth.shape[::-1], interpolation=cv2.INTER_NEAREST)
+        d = d * np.float32(depth_scale)
+        ok = np.isfinite(depth) & (depth > 0) & (depth < max_depth) & (d > 0)
+        true_scale.append(float(np.median(depth[ok] / d[ok])))
+        h = camera_height_from_depth(d, DEFAULT_CAMERA, seed=i)
+        height_scale.append(np.nan if h is None else p.cam_height / h)
     t, h = np.array(true_scale), np.array(height_scale)
     return {"frames": len(t), "true_scale_median": float(np.median(t)),
             "true_scale_p10_p90": [float(np.percentile(t, 10)), float(np.percentile(t, 90))],

@@ -12,7 +12,7 @@ from cloudaug.geometry import Camera, backproject, transform_points
 from cloudaug.sim import (LANE_WIDTH, Renderer, Town, Vehicle, VehicleParams, VehicleState, build_town,
                           camera_pose, evaluate, record_drive, vehicle_state_from_camera)
 from cloudaug.sim import textures as tx
-from cloudaug.sim.vehicle import PurePursuit
+from cloudaug.sim.vehicle import PurePursuit, expert_lap, lap_frames
 
 
 @pytest.fixture(scope="module")
@@ -265,6 +265,16 @@ def test_pure_pursuit_corrects_offset(town01):
         v.step(pp(v.state))
     _, _, lat = r.project(np.array([[v.state.x, v.state.y]]))
     assert abs(lat[0]) < 0.05
+
+
+def test_expert_lap_drives_one_lap_on_the_lane_centre(town01):
+    r, p = town01.routes["loop_cw"], VehicleParams()
+    laps = [(i, (v.state.x, v.state.y)) for i, v in expert_lap(r, p, every=25)]   # one vehicle, stepped on
+    assert [i for i, _ in laps] == list(range(0, lap_frames(r, p), 25))
+    xy = np.array([q for _, q in laps])
+    _, s, lat = r.project(xy)
+    assert np.abs(lat).max() < 0.3                        # on the lane centre all lap
+    assert s.max() > r.length - 2 * 25 * p.speed * p.dt   # and round it (the last point may project on the start)
 
 
 def test_record_drive_layout(tmp_path, town01):

@@ -6,6 +6,7 @@ atan(alpha * dx) with dx > 0 to the right, docs/architecture.md). The state is t
 """
 from __future__ import annotations
 
+from collections.abc import Iterator
 from dataclasses import dataclass
 
 import numpy as np
@@ -147,6 +148,21 @@ class PurePursuit:
         right = dxw * sn - dyw * c            # offset to the right of the heading
         ld2 = dxw * dxw + dyw * dyw
         return float(np.arctan(2.0 * self.p.wheelbase * right / max(ld2, 1e-6)))
+
+
+def lap_frames(route: Route, p: VehicleParams) -> int:
+    """Frames of one lap of `route` at the vehicle's speed."""
+    return int(route.length / (p.speed * p.dt))
+
+
+def expert_lap(route: Route, p: VehicleParams, every: int = 1) -> Iterator[tuple[int, Vehicle]]:
+    """The expert (pure pursuit) driving one lap of `route` from its start: (frame, vehicle)
+    at every `every`-th frame, before the frame's step (one vehicle, stepped on after each yield)."""
+    veh, expert = Vehicle.on_route(route, 0.0, p), PurePursuit(route, p)
+    for i in range(lap_frames(route, p)):
+        if i % every == 0:
+            yield i, veh
+        veh.step(expert(veh.state))
 
 
 class RouteJoiner:
