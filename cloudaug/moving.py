@@ -105,6 +105,9 @@ class View(NamedTuple):
 def view(depth: np.ndarray, T_wc: np.ndarray, cam: Camera, stride: int = STRIDE) -> View:
     from cloudaug.fill_in import nearest_depth
     depth = np.asarray(depth, np.float32)
+    if depth.shape != (cam.height, cam.width):
+        raise ValueError(f"moving-object filter: a depth map is {depth.shape[1]}x{depth.shape[0]}, "
+                         f"the camera {cam.width}x{cam.height}")
     P, v, u = _sampled_points(depth, cam, stride)
     return View(depth, np.asarray(T_wc, np.float64), P, v, u, nearest_depth(depth, 1))
 
@@ -113,13 +116,6 @@ def moving_mask(depth: np.ndarray, T_wc: np.ndarray, past: Sequence[tuple[np.nda
                 cam: Camera, stride: int = STRIDE) -> np.ndarray:
     """(H, W) bool: the pixels of frame t (dense z-depth `depth`, pose `T_wc`) on objects that
     moved, judged from `past` [(depth_k, T_wc_k), ...] (pick them with `pick_past`)."""
-    H, W = np.shape(depth)
-    if (cam.width, cam.height) != (W, H):
-        raise ValueError(f"moving_mask: depth is {W}x{H}, the camera {cam.width}x{cam.height}")
-    for depth_k, _ in past:
-        if np.shape(depth_k) != (H, W):
-            raise ValueError(f"moving_mask: a past depth map is {np.shape(depth_k)[1]}x{np.shape(depth_k)[0]}, "
-                             f"not {W}x{H}")
     return _moving_mask(view(depth, T_wc, cam, stride), [view(d, T, cam, stride) for d, T in past], cam, stride)
 
 
@@ -171,9 +167,6 @@ class MovingFilter:
         T = np.asarray(T_wc, np.float64)
         if not np.all(np.isfinite(T)):         # an unposed frame: nothing to judge it by
             return np.zeros(np.shape(depth), bool)
-        if np.shape(depth) != (self.cam.height, self.cam.width):
-            raise ValueError(f"moving_mask: depth is {np.shape(depth)[1]}x{np.shape(depth)[0]}, "
-                             f"the camera {self.cam.width}x{self.cam.height}")
         now = view(depth, T, self.cam)
         centres = np.array([k.T_wc[:3, 3] for k in self.history]).reshape(-1, 3)
         m = _moving_mask(now, [self.history[i] for i in pick_past(centres, T[:3, 3])], self.cam, STRIDE)

@@ -136,8 +136,10 @@ def test_a_stopped_camera_judges_nothing():
 
 def test_moving_mask_checks_sizes():
     d = _render(0.0, [])
-    with pytest.raises(ValueError, match="past depth map"):
+    with pytest.raises(ValueError, match="depth map is 640x10, the camera 640x192"):
         moving_mask(d, _pose(1.0), [(d[:10], _pose(0.0))], CAM)
+    with pytest.raises(ValueError, match="depth map is 640x10"):
+        MovingFilter(CAM).mask(d[:10], _pose(0.0))
 
 
 def _car_drive():
