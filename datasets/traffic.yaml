@@ -9,8 +9,12 @@ dataset:
   clouds:
     max_depth: 20.0
     # no points from moving vehicles in any cloud, in training and at run time (cloudaug/moving.py;
-    # docs/results/traffic.md). --set dataset.clouds.drop_moving=false is the run without it
+    # docs/results/traffic.md). --set dataset.clouds.drop_moving=false (and moving_frames=past) is the run without it
     drop_moving: true
+    # generation judges each frame by the later frames too (the drive is recorded; the closed
+    # loop has the past only): 90 % of the vehicle pixels in the training clouds instead of 73 %.
+    # --set dataset.clouds.moving_frames=past is the run with the past only
+    moving_frames: past_and_future
   trajectories:
     num: 10
     min_offset: -2.0

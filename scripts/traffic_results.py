@@ -13,9 +13,11 @@ default docs/results/traffic.json), so the steps can run one at a time:
     nice -n 10 .venv/bin/python scripts/traffic_results.py eval clutter01 town02
     nice -n 10 .venv/bin/python scripts/traffic_results.py moving /tmp/trd/clutter01_t10 --depth-model DEPTH_MODEL
     .venv/bin/cloudaug experiment --config datasets/traffic.yaml --profile fast --only ours \
-        --results docs/results/traffic_experiment_drop_moving
+        --results docs/results/traffic_experiment_two_sided
     .venv/bin/cloudaug experiment --config datasets/traffic.yaml --profile fast --only ours \
-        --set dataset.clouds.drop_moving=false --results docs/results/traffic_experiment
+        --set dataset.clouds.moving_frames=past --results docs/results/traffic_experiment_drop_moving
+    .venv/bin/cloudaug experiment --config datasets/traffic.yaml --profile fast --only ours \
+        --set dataset.clouds.drop_moving=false --set dataset.clouds.moving_frames=past --results docs/results/traffic_experiment
     .venv/bin/python scripts/traffic_results.py summary /tmp/trd/clutter01_t10
 
 ghosts: cloudaug.sim.ghosts over every 5th base frame from frame 10, GT poses and depth,
@@ -26,7 +28,8 @@ poses) on the drive, AbsRel within 20 m on all pixels and on vehicle pixels
 (gt/instances > 0). render: ms per frame of the renderer with and without the traffic.
 eval: the closed loop (20 starts x 135 frames) of the built-in drivers with and without
 traffic (the argument names towns). moving: the moving-object filter's share of vehicle and
-static pixels dropped (clouds.drop_moving).
+static pixels dropped (clouds.drop_moving), with earlier frames only and with later ones too
+(clouds.moving_frames).
 """
 from __future__ import annotations
 
@@ -232,8 +235,9 @@ def cmd_summary(args) -> None:
     js["ghost_points_pct"] = ghosts.get("missing_static", {}).get("ghost_pct")
     js["ghost_points_pct_handling_off"] = ghosts.get("missing", {}).get("ghost_pct")
     # ours in the closed loop with traffic: `cloudaug experiment --config datasets/traffic.yaml
-    # --only ours` (trained on a clutter01 drive with 10 vehicles) with and without the moving-object
-    # filter, its clutter01 cell: the issue's town01 with parked cars and moving vehicles
+    # --only ours` (trained on a clutter01 drive with 10 vehicles; generation's filter two-sided)
+    # with and without the moving-object filter, its clutter01 cell: the issue's town01 with
+    # parked cars and moving vehicles
     for key, exp in (("ratio_on_lane", Path(args.experiment)),
                      ("ratio_on_lane_moving_filter_off", Path(args.experiment_filter_off))):
         cell = (json.loads(exp.read_text())["configs"]["ours"].get("town01:clutter=2", {}).get("selfsup")
@@ -250,7 +254,7 @@ def main() -> None:
     ap.add_argument("step", choices=["ghosts", "poses", "depth", "render", "eval", "moving", "summary"])
     ap.add_argument("drives", nargs="+")
     ap.add_argument("--json", default=str(ROOT / "docs" / "results" / "traffic.json"))
-    ap.add_argument("--experiment", default=str(ROOT / "docs" / "results" / "traffic_experiment_drop_moving"
+    ap.add_argument("--experiment", default=str(ROOT / "docs" / "results" / "traffic_experiment_two_sided"
                                                 / "experiment.json"),
                     help="summary: the traffic experiment's results (ratio_on_lane)")
     ap.add_argument("--experiment-filter-off", default=str(ROOT / "docs" / "results" / "traffic_experiment"
