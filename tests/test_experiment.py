@@ -1,4 +1,5 @@
 import json
+from pathlib import Path
 
 import pytest
 
@@ -284,3 +285,16 @@ def test_traffic_reaches_the_recording_and_every_episode_and_keys_only_when_set(
     Experiment(dataclasses.replace(PROFILES["fast"], eval_steering="vehicle"), {}, tmp_path,
                progress=False).evaluate(model, "selfsup", "town01")
     assert geometry == [(2.5, 1.25, 0.6)] and len(list((tmp_path / "evals").iterdir())) == 3
+
+
+@pytest.mark.parametrize("name", sorted(p.name for p in (Path(__file__).resolve().parents[1] / "datasets").glob("*.yaml")))
+def test_every_shipped_experiment_file_has_a_valid_dataset_section(name):
+    """A typo or an out-of-range value in datasets/*.yaml fails here, not an hour into a run."""
+    from cloudaug.config import flatten_config
+    values, _ = load_experiment_file(Path(__file__).resolve().parents[1] / "datasets" / name)
+    cfg = load_config(values=flatten_config(values))
+    for key, v in flatten_config(values).items():       # and every value reached the config
+        obj = cfg
+        for part in key.split("."):
+            obj = getattr(obj, part)
+        assert obj == v or (isinstance(v, list) and list(obj) == v), key
