@@ -24,7 +24,7 @@ ends do not). Flagged pixels go too, dilated by one sampling step.
 """
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from typing import NamedTuple
 
 import numpy as np
@@ -192,3 +192,16 @@ def future_masks(depth, T_wc: np.ndarray, cam: Camera, progress: bool = False) -
     for i in tqdm(range(n - 1, -1, -1), desc="moving (future frames)", unit="frame", disable=not progress):
         out[i] = np.packbits(f.mask(depth[i], T_wc[i]), axis=-1)
     return out
+
+
+def drive_masks(depth, T_wc: np.ndarray, cam: Camera, future: bool = False,
+                progress: bool = False) -> Iterator[np.ndarray]:
+    """Each frame's moving pixels (H, W) bool, in driving order: judged from the frames before
+    it (the run time's test) and, with `future`, from the frames after it too."""
+    later = future_masks(depth, T_wc, cam, progress) if future else None
+    f = MovingFilter(cam)
+    for i in range(len(depth)):
+        m = f.mask(depth[i], T_wc[i])
+        if later is not None:
+            m |= np.unpackbits(later[i], axis=-1, count=m.shape[1]).astype(bool)
+        yield m

@@ -64,24 +64,21 @@ def edge_clouds(seq: Sequence, depth, cfg: Config, store_path: Path, progress: b
     frames before, and after with clouds.moving_frames "past_and_future"), written frame by
     frame to a CloudStore in the work folder, so a long drive's clouds never sit in memory
     whole. Also returns the share of valid depth pixels dropped as moving (None when off)."""
-    from cloudaug.moving import MovingFilter, future_masks
+    from cloudaug.moving import drive_masks
     store = CloudStore(store_path)
     sizes = []
     hood = getattr(seq, "static_mask", None)       # the car's hood (frames.mask): never in a cloud
-    moving = MovingFilter(seq.camera) if cfg.clouds.drop_moving else None
-    if moving is not None and T_wc is None:
-        raise ValueError("clouds.drop_moving needs the drive's poses")
-    future = (future_masks(depth, T_wc, seq.camera, progress)
-              if T_wc is not None and moving is not None and cfg.clouds.moving_frames == "past_and_future" else None)
+    moving = None
+    if cfg.clouds.drop_moving:
+        if T_wc is None:
+            raise ValueError("clouds.drop_moving needs the drive's poses")
+        moving = drive_masks(depth, T_wc, seq.camera, cfg.clouds.moving_frames == "past_and_future", progress)
     n_moving = n_valid = 0
     try:
         for i in tqdm(range(len(seq)), desc="clouds", unit="frame", disable=not progress):
             d, static = depth[i], hood
             if moving is not None:
-                assert T_wc is not None
-                m = moving.mask(d, T_wc[i])
-                if future is not None:
-                    m |= np.unpackbits(future[i], axis=-1, count=m.shape[1]).astype(bool)
+                m = next(moving)
                 n_moving += int(m.sum())
                 n_valid += int((d > 0).sum())
                 static = m if hood is None else (m | hood)

@@ -17,7 +17,8 @@ default docs/results/traffic.json), so the steps can run one at a time:
     .venv/bin/cloudaug experiment --config datasets/traffic.yaml --profile fast --only ours \
         --set dataset.clouds.moving_frames=past --results docs/results/traffic_experiment_drop_moving
     .venv/bin/cloudaug experiment --config datasets/traffic.yaml --profile fast --only ours \
-        --set dataset.clouds.drop_moving=false --set dataset.clouds.moving_frames=past --results docs/results/traffic_experiment
+        --set dataset.clouds.drop_moving=false --set dataset.clouds.moving_frames=past \
+        --results docs/results/traffic_experiment
     .venv/bin/python scripts/traffic_results.py summary /tmp/trd/clutter01_t10
 
 ghosts: cloudaug.sim.ghosts over every 5th base frame from frame 10, GT poses and depth,
@@ -107,14 +108,11 @@ def detected_moving(d, depth_model: str | None) -> np.ndarray:
     """(F,H,W) bool: the two-sided moving-object filter (earlier and later frames, GT poses)
     on the depth of a first self-supervised network trained on the drive."""
     from cloudaug.depth import DepthModel
-    from cloudaug.moving import MovingFilter, future_masks
+    from cloudaug.moving import drive_masks
     if not depth_model:
         raise SystemExit("--dynamic-mask detected needs --depth-model (the first network)")
     depth = DepthModel.load(depth_model).predict_batch(np.stack(d.rgb), out_size=(d.camera.width, d.camera.height))
-    later = future_masks(depth, d.T_wc, d.camera)
-    f = MovingFilter(d.camera)
-    return np.stack([f.mask(depth[i], d.T_wc[i]) | np.unpackbits(later[i], axis=-1, count=depth.shape[2]).astype(bool)
-                     for i in range(len(depth))])
+    return np.stack(list(drive_masks(depth, d.T_wc, d.camera, future=True)))
 
 
 def cmd_depth(args) -> dict:

@@ -162,20 +162,17 @@ def moving_filter_stats(d: SimDrive, depth: np.ndarray | None = None, max_depth:
     drops, of static ones, and ms per frame (the forward pass; the backward one costs the same)."""
     import time
 
-    from cloudaug.moving import MovingFilter, future_masks
+    from cloudaug.moving import drive_masks
     if d.instances is None:
         raise CloudaugError("the filter's figures need a recording with traffic (gt/instances)")
     depth = d.depth if depth is None else depth
-    later = future_masks(depth, d.T_wc, d.camera) if future else None
-    f = MovingFilter(d.camera)
+    masks = drive_masks(depth, d.T_wc, d.camera, future)
     caught = vehicle = dropped = static = 0
     ms = []
     for i in range(len(depth)):
         t = time.perf_counter()
-        m = f.mask(depth[i], d.T_wc[i])
+        m = next(masks)             # (with `future`, the first one runs the backward pass too)
         ms.append(1e3 * (time.perf_counter() - t))
-        if later is not None:
-            m |= np.unpackbits(later[i], axis=-1, count=m.shape[1]).astype(bool)
         valid = (d.depth[i] > 0) & (d.depth[i] <= max_depth) & (depth[i] > 0) & (depth[i] <= max_depth)
         veh = valid & (d.instances[i] > 0)
         caught, vehicle = caught + int((m & veh).sum()), vehicle + int(veh.sum())
