@@ -38,6 +38,7 @@ def main() -> None:
         fr, yaw, dx, off = (np.asarray(r[f"samples/{k}"]) for k in ("frame", "yaw", "dx", "offset"))
         sel = np.flatnonzero(np.isin(fr, np.unique(fr)[::a.every]) & (yaw == 0))
         err = np.array([st.predict_dx(p) for p in r.points_batch(sel)]) - dx[sel]
+        T_wc = np.asarray(r["frames/T_wc"])
     out: dict = {"model": str(a.model), "base_frames": int(len(np.unique(fr[sel]))), "per_offset": {}}
     for o in np.unique(off[sel]):
         m = off[sel] == o
@@ -46,12 +47,19 @@ def main() -> None:
     at_ref = off[sel] == 0
     ref = sel[at_ref]
     straight = np.abs(dx[ref]) <= 0.3
+    # a model whose clouds drop moving objects judges each frame by the ones before it:
+    # then the Steerer sees every frame in driving order, with the dataset's poses
+    wanted = {int(fr[j]): j for j in ref}
+    order = range(max(wanted) + 1) if st.clouds_cfg.drop_moving else sorted(wanted)
     from_frames = []
-    for j in ref:
-        bgr = cv2.imread(str(a.frames / f"{int(fr[j]):06d}.png"))
+    for f in order:
+        path = a.frames / f"{f:06d}.png"
+        bgr = cv2.imread(str(path))
         if bgr is None:
-            raise SystemExit(f"error: {a.frames / f'{int(fr[j]):06d}.png'}: cannot read the frame")
-        from_frames.append(st(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)) - dx[j])
+            raise SystemExit(f"error: {path}: cannot read the frame")
+        pred = st(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB), T_wc=T_wc[f])
+        if f in wanted:
+            from_frames.append(pred - dx[wanted[f]])
     e_ds, e_fr = err[at_ref], np.array(from_frames)
     out["reference"] = {"straight_frames": int(straight.sum()),
                         "dataset_cloud": {"mean_error": float(e_ds.mean()), "straight": float(e_ds[straight].mean())},
