@@ -140,6 +140,8 @@ class Experiment:
     # now or by an earlier run whose cache this one reuses (by cache file: each counted once)
     eval_s: dict = field(default_factory=dict)
     train_s: dict = field(default_factory=dict)
+    # each checkpoint's training figures (best epoch, its train and validation loss), by file name
+    train_metrics: dict = field(default_factory=dict)
 
     def say(self, msg: str) -> None:
         stamp = time.strftime("%H:%M:%S")
@@ -206,8 +208,9 @@ class Experiment:
             finally:
                 tmp.unlink(missing_ok=True)
         from cloudaug.model.checkpoint import load_checkpoint
-        history = load_checkpoint(out).get("metrics", {}).get("history", [])
-        self.train_s[out.name] = sum(float(h.get("seconds", 0.0)) for h in history)
+        metrics = load_checkpoint(out).get("metrics", {})
+        self.train_s[out.name] = sum(float(h.get("seconds", 0.0)) for h in metrics.get("history", []))
+        self.train_metrics[out.name] = {k: metrics.get(k) for k in ("best_epoch", "train_loss", "val_loss")}
         return out
 
     def train(self, dataset: Path, name: str, seed: int) -> Path:
@@ -405,6 +408,9 @@ def run_experiment(config_file: str | Path | None = None, profile: str = "fast",
                                                    for k, v in dataclasses.asdict(prof).items()},
         "configs": table, "versus_ours": versus, "perturbation": perturbation,
         "mean_over_towns": mean_over_towns, "train_seeds": list(seeds),
+        # per configuration and depth mode, one entry per training seed (the order of train_seeds)
+        "training": {c: {mode: [ex.train_metrics.get(m.name, {}) for m in ms] for (cc, mode), ms in models.items()
+                         if cc == c} for c in {c for c, _ in models}},
         "wall_time_s": round(time.perf_counter() - t0, 1),
         "compute_s": {"evaluation": round(sum(ex.eval_s.values()), 1),
                       "training": round(sum(ex.train_s.values()), 1)},

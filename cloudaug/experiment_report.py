@@ -113,6 +113,22 @@ def _modes(result: dict) -> list[str]:
     return [m for m in MODE_WORDS if m in first]
 
 
+def val_loss_reading(result: dict, mode: str, config: str = "ours") -> list[str]:
+    """Whether the validation loss each seed's model was kept by ranks the seeds as they drive:
+    Spearman's rho between the losses and the seed means over towns (negative: a lower loss,
+    a better driver). Nothing with fewer than 3 seeds or a model without a validation loss."""
+    from cloudaug.stats import rank_correlation
+    trained = result.get("training", {}).get(config, {}).get(mode, [])
+    drive = result["mean_over_towns"][config][mode]["seeds"]
+    val = [t.get("val_loss") for t in trained]
+    if len(val) < 3 or len(val) != len(drive) or any(v is None for v in val):
+        return []
+    rho = rank_correlation(val, drive)
+    return [f"{LABELS.get(config, config)} ({MODE_WORDS[mode]}): validation loss per seed "
+            + ", ".join(f"{v:.3f}" for v in val) + f" m²; Spearman's rho with the seed's ratio on lane "
+            f"(mean over towns) {rho:+.2f} (negative: the lower loss drives better)."]
+
+
 def reading(result: dict) -> list[str]:
     """Plain sentences of what the numbers say: the goal for ours, and each paired comparison
     with ours that its interval supports ("below"/"above"); ties are listed as ties."""
@@ -136,6 +152,7 @@ def reading(result: dict) -> list[str]:
                        f"the goal ({goal}) is {'met' if ok else 'not met'}. Seed means: "
                        + "; ".join(f"{t} " + ", ".join(f"{x:.3f}" for x in ours[t][mode]["seeds"]) for t in towns)
                        + ".")
+            out.extend(val_loss_reading(result, mode))
     for c, per_town in result.get("versus_ours", {}).items():
         for mode in modes:
             v = [f"{t} {per_town[t][mode]['verdict']} ({per_town[t][mode]['diff']:+.3f})" for t in towns]

@@ -64,3 +64,22 @@ def paired_difference(a, b, n_boot: int = N_BOOT, seed: int = 0) -> dict:
     lo, hi = np.percentile(da - db, [2.5, 97.5])
     verdict = "below" if hi < 0 else "above" if lo > 0 else "tie"
     return {"diff": float(ma.mean() - mb.mean()), "ci95": [float(lo), float(hi)], "verdict": verdict}
+
+
+def rank_correlation(a, b) -> float:
+    """Spearman's rank correlation of two equally long 1-D samples (tied values share their
+    mean rank): +1 when b rises with a, -1 when it falls. NaN when either is constant."""
+    x, y = np.asarray(a, np.float64), np.asarray(b, np.float64)
+    if x.shape != y.shape or x.ndim != 1 or len(x) < 2:
+        raise ValueError(f"rank correlation needs two 1-D samples of the same length >= 2, got {x.shape} and {y.shape}")
+
+    def ranks(v: np.ndarray) -> np.ndarray:
+        r = np.empty(len(v))
+        r[np.argsort(v, kind="stable")] = np.arange(len(v), dtype=np.float64)
+        for u in np.unique(v):                      # ties: their mean rank
+            r[v == u] = r[v == u].mean()
+        return r
+
+    rx, ry = ranks(x) - (len(x) - 1) / 2, ranks(y) - (len(y) - 1) / 2
+    den = np.sqrt((rx ** 2).sum() * (ry ** 2).sum())
+    return float((rx * ry).sum() / den) if den > 0 else float("nan")

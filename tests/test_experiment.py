@@ -93,6 +93,12 @@ experiment: {record_frames: 100, episodes: 1, eval_frames: 15, perturbation: [0.
                 assert x["mean"] == pytest.approx(sum(x["seeds"]) / 2)
     assert set(out["versus_ours"]) == {"single_trajectory", *RGB_CONFIGS}
     assert len(list((tmp_path / "cache" / "models").glob("ours-selfsup-*.pt"))) == 2     # one per seed
+    # each seed's training figures, in train_seeds order, as its checkpoint has them
+    from cloudaug.model.checkpoint import load_checkpoint
+    trained = out["training"]["ours"]["selfsup"]
+    kept = sorted(load_checkpoint(m)["metrics"]["val_loss"]
+                  for m in (tmp_path / "cache" / "models").glob("ours-selfsup-*.pt"))
+    assert len(trained) == 2 and sorted(t["val_loss"] for t in trained) == pytest.approx(kept)
     assert set(out["perturbation"]) == {"ours", "supervised_rgb"}
     assert (tmp_path / "res" / "experiment.md").read_text().count("|") > 20
     assert res["configs"] == out["configs"]
@@ -121,6 +127,20 @@ def test_the_reading_checks_the_goal_on_the_mean_and_the_worst_start():
     assert "is not met" in reading(res([1.0, 1.0, 0.5, 1.0, 1.0]))[0]                   # the built-in towns goal
     assert "is not met" in reading({**res([0.9, 0.89]), **unseen})[0]
     assert "no start below" not in reading({**res([0.9, 0.9]), **unseen})[0]
+
+
+def test_the_reading_ranks_the_seeds_validation_loss_against_their_driving():
+    from cloudaug.experiment_report import reading
+
+    def res(val, seeds):
+        x = {"mean": 0.8, "ci95": [0.7, 0.9], "starts": [0.8], "seeds": seeds}
+        return {"configs": {"ours": {"town01": {"selfsup": x}}}, "mean_over_towns": {"ours": {"selfsup": x}},
+                "versus_ours": {}, "training": {"ours": {"selfsup": [{"val_loss": v} for v in val]}}}
+    lines = reading(res([0.05, 0.2, 0.1], [0.9, 0.7, 0.8]))        # the lower loss drives better
+    assert len(lines) == 2 and "rho" in lines[1] and "-1.00" in lines[1]
+    assert "+1.00" in reading(res([0.05, 0.2, 0.1], [0.7, 0.9, 0.8]))[1]
+    assert len(reading(res([0.05, 0.2], [0.9, 0.7]))) == 1           # two seeds rank nothing
+    assert len(reading(res([0.05, None, 0.1], [0.9, 0.7, 0.8]))) == 1
 
 
 def test_depth_modes_are_checked_and_the_reading_covers_only_those_run(tmp_path):

@@ -2,7 +2,7 @@
 import numpy as np
 import pytest
 
-from cloudaug.stats import bootstrap_summary, paired_difference
+from cloudaug.stats import bootstrap_summary, paired_difference, rank_correlation
 
 
 def test_constant_scores_have_a_point_interval():
@@ -57,3 +57,18 @@ def test_bad_scores_are_refused():
         bootstrap_summary([[0.5, np.nan]])
     with pytest.raises(ValueError, match="same starts"):
         paired_difference(np.ones((1, 3)), np.ones((1, 4)))
+
+
+def test_rank_correlation_known_cases():
+    x = np.array([0.05, 0.07, 0.09, 0.10, 0.12])
+    assert rank_correlation(x, np.exp(-x)) == pytest.approx(-1.0)      # any falling function
+    assert rank_correlation(x, x ** 3) == pytest.approx(1.0)
+    # one swapped pair out of 4 values: 1 - 6 * 2 / (4 * 15) = 0.8 (Spearman's formula, no ties)
+    assert rank_correlation([1, 2, 3, 4], [1, 3, 2, 4]) == pytest.approx(0.8)
+    # ties share their mean rank: ranks (0.5, 0.5, 2) against (0, 1, 2)
+    r = np.array([0.5, 0.5, 2.0]) - 1.0
+    assert rank_correlation([1, 1, 2], [1, 2, 3]) == pytest.approx((r * np.array([-1, 0, 1])).sum()
+                                                                    / np.sqrt((r ** 2).sum() * 2))
+    assert np.isnan(rank_correlation([1, 1, 1], [1, 2, 3]))
+    with pytest.raises(ValueError):
+        rank_correlation([1, 2], [1, 2, 3])
