@@ -218,8 +218,8 @@ def write_report(result: dict, ex, results_dir: Path, models: dict, depth_model)
         traffic_text += ", the PointNets steering with the dataset's gain atan(α·Δx)"
     text = f"""# The paper's experiment in the built-in simulator
 
-Made by `{result['command']}` (profile `{result['profile']}`: {s.get('note', '')};
-overrides of the profile, from the config file and --set: {json.dumps(result.get('profile_overrides') or {})}),
+Made by `{result['command']}` (profile `{result['profile']}`, by default: {s.get('note', '')};
+overrides of those defaults, from the config file and --set: {json.dumps(result.get('profile_overrides') or {})}),
 cloudaug {result['cloudaug_version']}, seed {result['seed']}, wall time {wall}
 on {result['machine']}. The numbers in `experiment.json` are the same.
 Training data: {_drives_text(s)}.
