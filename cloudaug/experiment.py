@@ -402,15 +402,17 @@ def run_experiment(config_file: str | Path | None = None, profile: str = "fast",
             perturbation[name][town] = {f"{x:g}": ex.evaluate(ms[0], mode, town, x, dm)["ratio_on_lane"]
                                         for x in prof.perturbation}
 
+    # per configuration and depth mode ("rgb" for the baselines), one entry per training seed
+    training: dict[str, dict] = {}
+    for (c, mode), ms in models.items():
+        training.setdefault(c, {})[mode] = [ex.train_metrics.get(m.name, {}) for m in ms]
     result = {
         "profile": prof.name, "profile_overrides": overrides,
         "profile_settings": {k: (list(v) if isinstance(v, tuple) else v)
                                                    for k, v in dataclasses.asdict(prof).items()},
         "configs": table, "versus_ours": versus, "perturbation": perturbation,
         "mean_over_towns": mean_over_towns, "train_seeds": list(seeds),
-        # per configuration and depth mode, one entry per training seed (the order of train_seeds)
-        "training": {c: {mode: [ex.train_metrics.get(m.name, {}) for m in ms] for (cc, mode), ms in models.items()
-                         if cc == c} for c in {c for c, _ in models}},
+        "training": training,
         "wall_time_s": round(time.perf_counter() - t0, 1),
         "compute_s": {"evaluation": round(sum(ex.eval_s.values()), 1),
                       "training": round(sum(ex.train_s.values()), 1)},
