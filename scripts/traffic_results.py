@@ -233,7 +233,7 @@ def cmd_summary(args) -> None:
     js["ghost_points_pct"] = ghosts.get("missing_static", {}).get("ghost_pct")
     js["ghost_points_pct_handling_off"] = ghosts.get("missing", {}).get("ghost_pct")
     # ours in the closed loop with traffic: `cloudaug experiment --config datasets/traffic.yaml
-    # --only ours` (trained on a clutter01 drive with 10 vehicles; generation's filter two-sided)
+    # --only ours` (trained on a clutter01 drive with 10 vehicles; generation's filter two-sided; 30 epochs)
     # with and without the moving-object filter, its clutter01 cell: the town01 with
     # parked cars and moving vehicles
     for key, exp in (("ratio_on_lane", Path(args.experiment)),
@@ -252,7 +252,7 @@ def main() -> None:
     ap.add_argument("step", choices=["ghosts", "poses", "depth", "render", "eval", "moving", "summary"])
     ap.add_argument("drives", nargs="+")
     ap.add_argument("--json", default=str(ROOT / "docs" / "results" / "traffic.json"))
-    ap.add_argument("--experiment", default=str(ROOT / "docs" / "results" / "traffic_experiment_two_sided"
+    ap.add_argument("--experiment", default=str(ROOT / "docs" / "results" / "traffic_experiment_30_epochs"
                                                 / "experiment.json"),
                     help="summary: the traffic experiment's results (ratio_on_lane)")
     ap.add_argument("--experiment-filter-off", default=str(ROOT / "docs" / "results" / "traffic_experiment"
