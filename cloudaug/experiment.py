@@ -73,6 +73,8 @@ class ExperimentProfile:
     # towns; 0.9 mean on towns the training drive never saw)
     goal_mean: float = 0.95
     goal_min_start: float | None = 0.8
+    # the towns the goal is about (each one of eval_towns); empty: every evaluated town
+    goal_towns: tuple[str, ...] = ()
     # moving vehicles in the training drives and in every closed-loop episode (sim --traffic);
     # a collision with one ends the episode
     record_traffic: int = 0
@@ -288,8 +290,15 @@ def _check_towns(prof: ExperimentProfile) -> ExperimentProfile:
     for setting in ("eval_towns", "perturbation_towns"):
         if isinstance(getattr(prof, setting), str) or not getattr(prof, setting):
             raise CloudaugError(f"experiment setting {setting}: expected a non-empty list of town names")
-    return dataclasses.replace(prof, record_town=canon("record_town", prof.record_town),
-                               eval_towns=tuple(canon("eval_towns", t) for t in prof.eval_towns),
+    if isinstance(prof.goal_towns, str):
+        raise CloudaugError("experiment setting goal_towns: expected a list of town names")
+    eval_towns = tuple(canon("eval_towns", t) for t in prof.eval_towns)
+    goal_towns = tuple(canon("goal_towns", t) for t in prof.goal_towns)
+    if set(goal_towns) - set(eval_towns):
+        raise CloudaugError(f"experiment setting goal_towns: {', '.join(sorted(set(goal_towns) - set(eval_towns)))} "
+                            f"not among eval_towns ({', '.join(eval_towns)})")
+    return dataclasses.replace(prof, record_town=canon("record_town", prof.record_town), eval_towns=eval_towns,
+                               goal_towns=goal_towns,
                                perturbation_towns=tuple(canon("perturbation_towns", t) for t in prof.perturbation_towns))
 
 
@@ -388,6 +397,9 @@ def run_experiment(config_file: str | Path | None = None, profile: str = "fast",
                   for t in prof.eval_towns} for c in scores if c != "ours" and "ours" in scores}
     mean_over_towns = {c: {mode: bootstrap_summary(np.concatenate([scores[c][t][mode] for t in prof.eval_towns], axis=1))
                            for mode in modes} for c in scores}
+    goal_towns = prof.goal_towns or prof.eval_towns
+    goal = ({mode: bootstrap_summary(np.concatenate([scores["ours"][t][mode] for t in goal_towns], axis=1))
+             for mode in modes} if "ours" in scores else {})
 
     perturbation: dict[str, dict] = {}
     pert_models = {"ours": models.get(("ours", "selfsup")) if "selfsup" in modes else None,
@@ -412,6 +424,8 @@ def run_experiment(config_file: str | Path | None = None, profile: str = "fast",
                                                    for k, v in dataclasses.asdict(prof).items()},
         "configs": table, "versus_ours": versus, "perturbation": perturbation,
         "mean_over_towns": mean_over_towns, "train_seeds": list(seeds),
+        # ours over the goal's towns (goal_towns; all of them by default): what the reading checks
+        "goal": {"towns": list(goal_towns), "ours": goal},
         "training": training,
         "wall_time_s": round(time.perf_counter() - t0, 1),
         "compute_s": {"evaluation": round(sum(ex.eval_s.values()), 1),

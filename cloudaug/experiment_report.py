@@ -139,16 +139,19 @@ def reading(result: dict) -> list[str]:
     settings = result.get("profile_settings", {})
     goal_mean = settings.get("goal_mean", 0.95)
     goal_floor = settings.get("goal_min_start", 0.8)
+    # the towns the goal is about (goal_towns; results made before the setting: every town)
+    goal_towns = result.get("goal", {}).get("towns") or towns
     if ours is not None:
         for mode in modes:
             word = MODE_WORDS[mode]
-            m = result["mean_over_towns"]["ours"][mode]
+            m = result.get("goal", {}).get("ours", {}).get(mode) or result["mean_over_towns"]["ours"][mode]
             # "starts" holds each start's mean over the training seeds (the goal is about the seed mean)
-            worst = min((v, t, i) for t in towns for i, v in enumerate(ours[t][mode]["starts"]))
+            worst = min((v, t, i) for t in goal_towns for i, v in enumerate(ours[t][mode]["starts"]))
             ok = m["mean"] >= goal_mean and (goal_floor is None or worst[0] >= goal_floor)
             goal = f"mean >= {goal_mean}" + (f", no start below {goal_floor}" if goal_floor is not None else "")
+            over = f"{len(towns)} town(s)" if len(goal_towns) == len(towns) else ", ".join(goal_towns)
             out.append(f"Ours with {word}: mean {m['mean']:.3f} [{m['ci95'][0]:.2f}, {m['ci95'][1]:.2f}] over "
-                       f"{len(towns)} town(s); worst start (mean over seeds) {worst[0]:.2f} ({worst[1]} #{worst[2]}); "
+                       f"{over}; worst start (mean over seeds) {worst[0]:.2f} ({worst[1]} #{worst[2]}); "
                        f"the goal ({goal}) is {'met' if ok else 'not met'}. Seed means: "
                        + "; ".join(f"{t} " + ", ".join(f"{x:.3f}" for x in ours[t][mode]["seeds"]) for t in towns)
                        + ".")

@@ -44,6 +44,7 @@ experiment:
   perturbation: [0.0]
   goal_mean: 0.9            # issue 17: ours >= 0.9 with traffic, self-supervised depth
   goal_min_start: null
+  goal_towns: [clutter01]   # the issue's town01 with parked cars and traffic; town02 is reported beside it
   # the fast profile's 15 epochs leave the traffic drive's nets unconverged (training loss
   # still falling; one seed of six leaned 0.16 m on its own drive and drove 0.66): with 30 the
   # six seeds drive clutter01 among traffic at 0.86-0.92 instead of 0.66-0.89 (docs/results/traffic.md)

@@ -99,6 +99,8 @@ experiment: {record_frames: 100, episodes: 1, eval_frames: 15, perturbation: [0.
     kept = sorted(load_checkpoint(m)["metrics"]["val_loss"]
                   for m in (tmp_path / "cache" / "models").glob("ours-selfsup-*.pt"))
     assert len(trained) == 2 and sorted(t["val_loss"] for t in trained) == pytest.approx(kept)
+    assert out["goal"]["towns"] == ["town01", "town02"]                    # every town by default
+    assert out["goal"]["ours"]["selfsup"]["mean"] == pytest.approx(out["mean_over_towns"]["ours"]["selfsup"]["mean"])
     assert set(out["perturbation"]) == {"ours", "supervised_rgb"}
     assert (tmp_path / "res" / "experiment.md").read_text().count("|") > 20
     assert res["configs"] == out["configs"]
@@ -127,6 +129,27 @@ def test_the_reading_checks_the_goal_on_the_mean_and_the_worst_start():
     assert "is not met" in reading(res([1.0, 1.0, 0.5, 1.0, 1.0]))[0]                   # the built-in towns goal
     assert "is not met" in reading({**res([0.9, 0.89]), **unseen})[0]
     assert "no start below" not in reading({**res([0.9, 0.9]), **unseen})[0]
+
+
+def test_the_goal_is_read_over_goal_towns_only(tmp_path):
+    from cloudaug.experiment_report import reading
+
+    def cell(starts):
+        return {"mean": sum(starts) / len(starts), "ci95": [0.0, 1.0], "starts": starts, "seeds": [sum(starts) / len(starts)]}
+    busy, quiet = cell([0.85, 0.85]), cell([1.0, 1.0])
+    res = {"configs": {"ours": {"town01:clutter=2": {"selfsup": busy}, "town02": {"selfsup": quiet}}},
+           "mean_over_towns": {"ours": {"selfsup": cell([0.85, 0.85, 1.0, 1.0])}}, "versus_ours": {},
+           "profile_settings": {"goal_mean": 0.9, "goal_min_start": None}}
+    assert "is met" in reading(res)[0]                                   # 0.925 over both towns
+    res["goal"] = {"towns": ["town01:clutter=2"], "ours": {"selfsup": busy}}
+    line = reading(res)[0]
+    assert "is not met" in line and "0.850" in line and "over town01:clutter=2;" in line
+    with pytest.raises(CloudaugError, match="goal_towns.*town03"):
+        run_experiment(None, "fast", tmp_path / "cache", tmp_path / "res", progress=False,
+                       profile_overrides={"goal_towns": ["town03"]})
+    with pytest.raises(CloudaugError, match="goal_towns.*seed:5.*not among eval_towns"):
+        run_experiment(None, "fast", tmp_path / "cache", tmp_path / "res", progress=False,
+                       profile_overrides={"goal_towns": ["seed:5"]})
 
 
 def test_the_reading_ranks_the_seeds_validation_loss_against_their_driving():
