@@ -135,7 +135,8 @@ def test_the_goal_is_read_over_goal_towns_only(tmp_path):
     from cloudaug.experiment_report import reading
 
     def cell(starts):
-        return {"mean": sum(starts) / len(starts), "ci95": [0.0, 1.0], "starts": starts, "seeds": [sum(starts) / len(starts)]}
+        m = sum(starts) / len(starts)
+        return {"mean": m, "ci95": [0.0, 1.0], "starts": starts, "seeds": [m]}
     busy, quiet = cell([0.85, 0.85]), cell([1.0, 1.0])
     res = {"configs": {"ours": {"town01:clutter=2": {"selfsup": busy}, "town02": {"selfsup": quiet}}},
            "mean_over_towns": {"ours": {"selfsup": cell([0.85, 0.85, 1.0, 1.0])}}, "versus_ours": {},
