@@ -12,6 +12,7 @@ default docs/results/traffic.json), so the steps can run one at a time:
     nice -n 10 .venv/bin/python scripts/traffic_results.py render /tmp/trd/clutter01_t10
     nice -n 10 .venv/bin/python scripts/traffic_results.py eval clutter01 town02
     nice -n 10 .venv/bin/python scripts/traffic_results.py moving /tmp/trd/clutter01_t10 --depth-model DEPTH_MODEL
+    nice -n 10 .venv/bin/python scripts/traffic_results.py snap /tmp/trd/clutter01_t10 --depth-model DEPTH_MODEL
     .venv/bin/cloudaug experiment --config datasets/traffic.yaml --profile fast --only ours \
         --results docs/results/traffic_experiment_two_sided
     .venv/bin/cloudaug experiment --config datasets/traffic.yaml --profile fast --only ours \
@@ -30,7 +31,8 @@ poses) on the drive, AbsRel within 20 m on all pixels and on vehicle pixels
 eval: the closed loop (20 starts x 135 frames) of the built-in drivers with and without
 traffic (the argument names towns). moving: the moving-object filter's share of vehicle and
 static pixels dropped (clouds.drop_moving), with earlier frames only and with later ones too
-(clouds.moving_frames).
+(clouds.moving_frames). snap: the network's depth with moving pixels snapped to the road
+where they stand (cloudaug/depth/contact.py), under the simulator's and the detected mask.
 """
 from __future__ import annotations
 
@@ -221,6 +223,39 @@ def cmd_moving(args) -> dict:
     return out
 
 
+def cmd_snap(args) -> dict:
+    """A depth network's vehicles snapped to where they stand (cloudaug.depth.contact.snap_to_road)
+    under the simulator's vehicle mask (an oracle) and under the two-sided moving-object filter
+    run on the network's own depth: AbsRel within 20 m on vehicle and static pixels."""
+    from cloudaug.depth import DepthModel
+    from cloudaug.depth.contact import snap_to_road
+    from cloudaug.sim.ghosts import load_drive
+    if not args.depth_model:
+        raise SystemExit("snap needs --depth-model")
+    d = load_drive(args.drives[0])
+    pred = DepthModel.load(args.depth_model).predict_batch(np.stack(d.rgb), out_size=(d.camera.width, d.camera.height))
+    gt = d.depth
+    valid = (gt > 0) & (gt <= 20.0)
+    veh, stat = valid & (d.instances > 0), valid & (d.instances == 0)
+
+    def absrel(p, m):
+        return round(float(np.mean(np.abs(p[m] - gt[m]) / gt[m])), 4)
+
+    out: dict = {"drive": str(args.drives[0]), "depth_model": args.depth_model,
+                 "network": {"vehicles": absrel(pred, veh), "static": absrel(pred, stat), "all": absrel(pred, valid)}}
+    masks = {"gt": d.instances > 0, "detected": detected_moving(d, args.depth_model)}
+    for name, mask in masks.items():
+        snapped = np.stack([snap_to_road(p, m, d.camera) for p, m in zip(pred, mask)])
+        out[f"snapped_{name}_mask"] = {"vehicles": absrel(snapped, veh), "static": absrel(snapped, stat),
+                                       "all": absrel(snapped, valid), "changed_pixel_fraction_20m":
+                                       round(float((snapped != pred)[valid].mean()), 4)}
+        print(name, out[f"snapped_{name}_mask"], flush=True)
+    # vehicle pixels whose run of mask reaches the image's bottom have no contact in view
+    from cloudaug.depth.train import contact_rows
+    out["vehicle_pixels_without_contact_in_view"] = round(float((contact_rows(d.instances > 0) < 0)[veh].mean()), 4)
+    return out
+
+
 def cmd_summary(args) -> None:
     """The issue's four keys at the top level of the JSON, from the steps' figures."""
     path = Path(args.json)
@@ -249,7 +284,7 @@ def cmd_summary(args) -> None:
 
 def main() -> None:
     ap = argparse.ArgumentParser()
-    ap.add_argument("step", choices=["ghosts", "poses", "depth", "render", "eval", "moving", "summary"])
+    ap.add_argument("step", choices=["ghosts", "poses", "depth", "render", "eval", "moving", "snap", "summary"])
     ap.add_argument("drives", nargs="+")
     ap.add_argument("--json", default=str(ROOT / "docs" / "results" / "traffic.json"))
     ap.add_argument("--experiment", default=str(ROOT / "docs" / "results" / "traffic_experiment_30_epochs"
@@ -269,7 +304,7 @@ def main() -> None:
                     help="depth: weight of the ground-contact term on the dynamic pixels (with --dynamic-mask)")
     ap.add_argument("--traffic", type=int, default=10, help="eval: vehicles per episode")
     ap.add_argument("--depth-model", default=None,
-                    help="moving, depth --dynamic-mask detected: a self-supervised depth network of the drive")
+                    help="moving, snap, depth --dynamic-mask detected: a self-supervised depth network of the drive")
     ap.add_argument("--time-budget", type=float, default=None, help="depth: stop training after this many seconds")
     ap.add_argument("--paper10-modes", default="missing", help="ghosts: fill-in modes (off variants) for the 10 offsets")
     args = ap.parse_args()
@@ -278,7 +313,7 @@ def main() -> None:
         return
     t = time.time()
     res = {"ghosts": cmd_ghosts, "poses": cmd_poses, "depth": cmd_depth, "render": cmd_render,
-           "eval": cmd_eval, "moving": cmd_moving}[args.step](args)
+           "eval": cmd_eval, "moving": cmd_moving, "snap": cmd_snap}[args.step](args)
     key = args.step if args.step != "depth" else f"depth_{args.profile}_automask_{args.automask}" + (
         f"_dynamic_mask_{args.dynamic_mask}" if args.dynamic_mask != "none" else "") + (
         f"_contact_{args.contact_weight:g}" if args.contact_weight > 0 else "")

@@ -16,7 +16,7 @@ from cloudaug.poses.metrics import path_length
 SCALE_METHODS = ("camera_height", "speed", "factor", "none")
 
 
-def _ransac_plane(P: np.ndarray, rng: np.random.Generator, iters: int, rel_thresh: float,
+def ransac_plane(P: np.ndarray, rng: np.random.Generator, iters: int, rel_thresh: float,
                   max_normal_deg: float) -> tuple[np.ndarray, float, np.ndarray] | None:
     """Plane n·p = d (|n| = 1, d > 0 is the distance of the origin) with n near +y.
 
@@ -89,7 +89,7 @@ def camera_heights(T_wc: np.ndarray, points_world: np.ndarray, num_cameras: int 
         Q = Pc[cand]
         if len(Q) < min_points:
             continue
-        fit = _ransac_plane(Q, rng, 300, 0.05, max_normal_deg)
+        fit = ransac_plane(Q, rng, 300, 0.05, max_normal_deg)
         if fit is None:
             continue
         # Second pass: only the road just ahead (within 10 heights ahead and one height to
@@ -99,7 +99,7 @@ def camera_heights(T_wc: np.ndarray, points_world: np.ndarray, num_cameras: int 
         Q2 = Q[(Q[:, 2] < 10.0 * h0) & (np.abs(Q[:, 0]) < 1.0 * h0) & (Q[:, 1] > 0.3 * h0)]
         if len(Q2) < min_points:
             continue
-        fit2 = _ransac_plane(Q2, rng, 300, 0.06, max_normal_deg)
+        fit2 = ransac_plane(Q2, rng, 300, 0.06, max_normal_deg)
         if fit2 is None or fit2[2].sum() < 20:
             continue
         out[j] = fit2[1]
