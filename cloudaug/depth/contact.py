@@ -5,9 +5,9 @@ photometric loss assumes a static scene (docs/results/traffic.md). But a vehicle
 the road and its faces are close to vertical, and a vertical surface has one depth down an
 image column: the depth of the road where it meets it. So, given a mask of moving pixels,
 each masked pixel takes the depth of the road plane (fitted per frame to the depth map's
-lower image) at the nearest row below it whose own depth agrees with that plane. A masked
-pixel with no such row in its column (the run reaches the image's bottom: a vehicle too
-close for its wheels to be in view) keeps its depth.
+lower image) at the nearest row below it from which the depth map agrees with that plane
+(`snap_to_road`). A masked pixel with no such row in its column (the run reaches the
+image's bottom: a vehicle too close for its wheels to be in view) keeps its depth.
 """
 from __future__ import annotations
 
@@ -53,7 +53,7 @@ def snap_to_road(depth: np.ndarray, mask: np.ndarray, camera: Camera, tol: float
                  seed: int = 0) -> np.ndarray:
     """A copy of one (H, W) depth map where every masked pixel takes the road plane's depth
     at the nearest row below it where the depth map lies on the plane (within tol x its
-    depth): the bottom of the standing thing it belongs to. Unchanged when no road plane is
+    depth) and still does further down: the bottom of the standing thing it belongs to. Unchanged when no road plane is
     found, and for masked pixels without such a row below them."""
     depth = np.asarray(depth, np.float32)
     mask = np.asarray(mask, bool)
@@ -74,8 +74,9 @@ def snap_to_road(depth: np.ndarray, mask: np.ndarray, camera: Camera, tol: float
     rows = np.arange(H)
     lower = np.empty((H, W), np.int64)
     for c in range(W):
-        col = np.where(np.isfinite(road[:, c]), road[:, c], np.inf)
-        # bottom up, the plane's depth rises: the lowest row still as deep as (1 - 3 tol) x
+        # bottom up, the plane's depth rises (to inf at the horizon): the lowest row still
+        # as deep as (1 - 3 tol) x this row's
+        col = road[:, c]
         lower[:, c] = H - 1 - np.searchsorted(col[::-1], col * (1 - 3 * tol))
     lower = np.clip(np.maximum(lower, rows[:, None]), 0, H - 1)
     on_road = agrees & np.take_along_axis(agrees, lower, axis=0)
