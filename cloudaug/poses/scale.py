@@ -17,7 +17,7 @@ SCALE_METHODS = ("camera_height", "speed", "factor", "none")
 
 
 def ransac_plane(P: np.ndarray, rng: np.random.Generator, iters: int, rel_thresh: float,
-                  max_normal_deg: float) -> tuple[np.ndarray, float, np.ndarray] | None:
+                 max_normal_deg: float) -> tuple[np.ndarray, float, np.ndarray] | None:
     """Plane n·p = d (|n| = 1, d > 0 is the distance of the origin) with n near +y.
 
     The inlier threshold is rel_thresh · d, so the fit does not depend on the unknown scale.
