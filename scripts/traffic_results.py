@@ -252,7 +252,12 @@ def cmd_snap(args) -> dict:
         print(name, out[f"snapped_{name}_mask"], flush=True)
     # vehicle pixels whose run of mask reaches the image's bottom have no contact in view
     from cloudaug.depth.train import contact_rows
-    out["vehicle_pixels_without_contact_in_view"] = round(float((contact_rows(d.instances > 0) < 0)[veh].mean()), 4)
+    no_contact = veh & (contact_rows(d.instances > 0) < 0)
+    out["vehicle_pixels_without_contact_in_view"] = round(float(no_contact[veh].mean()), 4)
+    if no_contact.any():
+        out["without_contact_true_depth_quartiles_m"] = np.round(np.percentile(gt[no_contact], [25, 50, 75]), 2).tolist()
+        out["without_contact_median_network_over_true"] = round(float(np.median(pred[no_contact] / gt[no_contact])), 3)
+        out["without_contact_instances"] = np.unique(d.instances[no_contact]).tolist()
     return out
 
 
