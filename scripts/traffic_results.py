@@ -229,6 +229,7 @@ def cmd_snap(args) -> dict:
     run on the network's own depth: AbsRel within 20 m on vehicle and static pixels."""
     from cloudaug.depth import DepthModel
     from cloudaug.depth.contact import snap_to_road
+    from cloudaug.depth.train import contact_rows
     from cloudaug.sim.ghosts import load_drive
     if not args.depth_model:
         raise SystemExit("snap needs --depth-model")
@@ -251,7 +252,6 @@ def cmd_snap(args) -> dict:
                                        round(float((snapped != pred)[valid].mean()), 4)}
         print(name, out[f"snapped_{name}_mask"], flush=True)
     # vehicle pixels whose run of mask reaches the image's bottom have no contact in view
-    from cloudaug.depth.train import contact_rows
     no_contact = veh & (contact_rows(d.instances > 0) < 0)
     out["vehicle_pixels_without_contact_in_view"] = round(float(no_contact[veh].mean()), 4)
     if no_contact.any():
