@@ -53,6 +53,11 @@ def merge(path: Path, key: str, value) -> None:
     path.write_text(json.dumps(js, indent=2) + "\n")
 
 
+def masked_absrel(pred: np.ndarray, gt: np.ndarray, m: np.ndarray) -> float | None:
+    """AbsRel pooled over the pixels of mask m (all frames together); None for an empty mask."""
+    return float(np.mean(np.abs(pred[m] - gt[m]) / gt[m])) if m.any() else None
+
+
 def cmd_ghosts(args) -> dict:
     from cloudaug.clouds import frame_cloud
     from cloudaug.config import CloudsConfig, TrajectoriesConfig
@@ -142,8 +147,7 @@ def cmd_depth(args) -> dict:
     stat = valid & (d.instances == 0)
 
     def absrel(m):
-        p = pred[m]
-        return float(np.mean(np.abs(p - gt[m]) / gt[m])) if m.any() else None
+        return masked_absrel(pred, gt, m)
 
     # per-frame median scaling is NOT applied: the poses are metric, so is the depth
     row = {"profile": prof.name, "steps": res.info.get("steps"), "automask": automask,
@@ -240,7 +244,8 @@ def cmd_snap(args) -> dict:
     veh, stat = valid & (d.instances > 0), valid & (d.instances == 0)
 
     def absrel(p, m):
-        return round(float(np.mean(np.abs(p[m] - gt[m]) / gt[m])), 4)
+        a = masked_absrel(p, gt, m)
+        return None if a is None else round(a, 4)
 
     out: dict = {"drive": str(args.drives[0]), "depth_model": args.depth_model,
                  "network": {"vehicles": absrel(pred, veh), "static": absrel(pred, stat), "all": absrel(pred, valid)}}

@@ -53,8 +53,8 @@ def snap_to_road(depth: np.ndarray, mask: np.ndarray, camera: Camera, tol: float
                  seed: int = 0) -> np.ndarray:
     """A copy of one (H, W) depth map where every masked pixel takes the road plane's depth
     at the nearest row below it where the depth map lies on the plane (within tol x its
-    depth) and still does further down: the bottom of the standing thing it belongs to. Unchanged when no road plane is
-    found, and for masked pixels without such a row below them."""
+    depth) and still does further down: the bottom of the standing thing it belongs to.
+    Unchanged when no road plane is found, and for masked pixels without such a row below."""
     depth = np.asarray(depth, np.float32)
     mask = np.asarray(mask, bool)
     if depth.shape != mask.shape or depth.shape != (camera.height, camera.width):
