@@ -150,6 +150,23 @@ class Experiment:
         self.log.append(f"{stamp} {msg}")
         print(f"[experiment {stamp}] {msg}", flush=True)
 
+    def prefetch(self, stage: str, calls: list[tuple], jobs: int) -> None:
+        """Compute the cache entries of `stage` ("train", "train_rgb" or "evaluate") for every
+        argument tuple in `calls`, `jobs` processes at a time. The caller then makes the same
+        calls in order and finds them cached, so a run's results do not depend on `jobs`."""
+        if jobs <= 1 or len(calls) <= 1:
+            return
+        import multiprocessing
+        from concurrent.futures import ProcessPoolExecutor
+        threads = max(1, (os.cpu_count() or 1) // jobs)
+        self.say(f"{stage}: {len(calls)} jobs, {min(jobs, len(calls))} processes of {threads} thread(s) each")
+        # spawn, not fork: a forked child of a process that has run torch's thread pool can hang
+        with ProcessPoolExecutor(min(jobs, len(calls)), mp_context=multiprocessing.get_context("spawn"),
+                                 initializer=_worker_threads, initargs=(threads,)) as pool:
+            state = (self.profile, self.dataset_values, self.cache)
+            for log in pool.map(_prefetch_one, [(state, stage, args) for args in calls]):
+                self.log.extend(log)
+
     # -- stages -----------------------------------------------------------------
     def record(self, name: str, noise: float) -> list[Path]:
         """The training drives: one per route of record_routes (or the town's default one)."""
@@ -268,6 +285,19 @@ class Experiment:
         return res
 
 
+def _worker_threads(threads: int) -> None:
+    import torch
+    torch.set_num_threads(threads)
+
+
+def _prefetch_one(task: tuple) -> list[str]:
+    """One Experiment stage call in a worker process; returns the log lines it wrote."""
+    (profile, dataset_values, cache), stage, args = task
+    ex = Experiment(profile, dataset_values, cache, progress=False)
+    getattr(ex, stage)(*args)
+    return ex.log
+
+
 def _depth_model_of(dataset: Path) -> Path | None:
     from cloudaug.data import open_dataset
     with open_dataset(dataset) as r:
@@ -304,9 +334,10 @@ def _check_towns(prof: ExperimentProfile) -> ExperimentProfile:
 
 def run_experiment(config_file: str | Path | None = None, profile: str = "fast", cache: str | Path = "experiment_cache",
                    results_dir: str | Path = "docs/results", progress: bool = True,
-                   configs: list[str] | None = None, profile_overrides: dict | None = None) -> dict:
+                   configs: list[str] | None = None, profile_overrides: dict | None = None, jobs: int = 1) -> dict:
     """`profile_overrides` (e.g. {"episodes": None}) apply after the file's experiment section;
-    keys starting with "dataset." (e.g. "dataset.clouds.drop_moving") after its dataset section."""
+    keys starting with "dataset." (e.g. "dataset.clouds.drop_moving") after its dataset section.
+    `jobs` processes train the models and run the evaluations (the results do not depend on it)."""
     if profile not in PROFILES:
         raise CloudaugError(f"unknown experiment profile {profile!r} (choose from {', '.join(PROFILES)})")
     dataset_values, file_overrides = load_experiment_file(config_file)
@@ -357,6 +388,8 @@ def run_experiment(config_file: str | Path | None = None, profile: str = "fast",
         load_config(values=dataset_flat)            # a bad dataset field fails before any recording
     except ConfigError as e:
         raise CloudaugError(f"{config_file or 'experiment'}: dataset section / --set dataset.*: {e}") from None
+    if jobs < 1:
+        raise CloudaugError(f"experiment: --jobs must be at least 1, got {jobs}")
     ex = Experiment(prof, dataset_flat, Path(cache), progress=progress)
     ex.cache.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
@@ -365,28 +398,43 @@ def run_experiment(config_file: str | Path | None = None, profile: str = "fast",
     seeds = tuple(int(x) for x in prof.train_seeds)
     if not seeds or len(set(seeds)) != len(seeds):
         raise CloudaugError(f"experiment setting train_seeds: expected distinct seeds, got {list(prof.train_seeds)}")
-    # models[(config, depth mode)] = one checkpoint per training seed; RGB baselines under mode "rgb"
-    models: dict[tuple[str, str], list[Path]] = {}
     depth_model = None
     modes = tuple(m for m in DEPTH_MODES if m in prof.depth_modes)
+    datasets = {}
     for mode in modes:
         for c in chosen:
-            ds = ex.dataset(drives, c, mode)
+            datasets[(c, mode)] = ds = ex.dataset(drives, c, mode)
             if mode == "selfsup" and depth_model is None:
                 depth_model = _depth_model_of(ds)
-            models[(c, mode)] = [ex.train(ds, f"{c}-{mode}", s) for s in seeds]
     rgb_drives = {"supervised_rgb": drives}
     if "supervised_rgb_noise_injection" in rgb_chosen:
         rgb_drives["supervised_rgb_noise_injection"] = ex.record("train_noise", prof.noise_injection)
-    for c in rgb_chosen:
-        models[(c, "rgb")] = [ex.train_rgb(rgb_drives[c], c, s) for s in seeds]
+    # models[(config, depth mode)] = one checkpoint per training seed; RGB baselines under mode "rgb"
+    train_args = {key: [(ds, f"{key[0]}-{key[1]}", s) for s in seeds] for key, ds in datasets.items()}
+    rgb_args = {(c, "rgb"): [(rgb_drives[c], c, s) for s in seeds] for c in rgb_chosen}
+    ex.prefetch("train", [a for args in train_args.values() for a in args], jobs)
+    ex.prefetch("train_rgb", [a for args in rgb_args.values() for a in args], jobs)
+    models: dict[tuple[str, str], list[Path]] = {
+        **{key: [ex.train(*a) for a in args] for key, args in train_args.items()},
+        **{key: [ex.train_rgb(*a) for a in args] for key, args in rgb_args.items()}}
+
+    def eval_args(c: str, mode: str, town: str) -> list[tuple]:
+        """ex.evaluate's arguments for configuration c's models (RGB baselines: mode "rgb")."""
+        run_mode = "rgb" if c in RGB_CONFIGS else mode
+        dm = None if run_mode == "rgb" else depth_model
+        return [(m, run_mode, town, 0.0, dm) for m in models[(c, run_mode)]]
+
+    # the perturbation study drives the first seed's model of ours and of the RGB baseline
+    pert_models = {"ours": ("selfsup", depth_model), "supervised_rgb": ("rgb", None)}
+    pert_args = {(c, town): {x: (models[(c, mode)][0], mode, town, x, dm) for x in prof.perturbation}
+                 for c, (mode, dm) in pert_models.items() if (c, mode) in models for town in prof.perturbation_towns}
+    ex.prefetch("evaluate", [a for c in [*chosen, *rgb_chosen] for t in prof.eval_towns for mode in modes
+                             for a in eval_args(c, mode, t)]
+                + [a for by_noise in pert_args.values() for a in by_noise.values()], jobs)
 
     def starts(c: str, mode: str, town: str) -> np.ndarray:
         """(seeds, starts) ratios on lane of configuration c."""
-        run_mode = "rgb" if c in RGB_CONFIGS else mode
-        dm = None if run_mode == "rgb" else depth_model
-        return np.array([[e["ratio_on_lane"] for e in ex.evaluate(m, run_mode, town, 0.0, dm)["episodes"]]
-                         for m in models[(c, run_mode)]])
+        return np.array([[e["ratio_on_lane"] for e in ex.evaluate(*a)["episodes"]] for a in eval_args(c, mode, town)])
 
     scores = {c: {t: {mode: starts(c, mode, t) for mode in modes} for t in prof.eval_towns}
               for c in [*chosen, *rgb_chosen]}
@@ -402,17 +450,8 @@ def run_experiment(config_file: str | Path | None = None, profile: str = "fast",
              for mode in modes} if "ours" in scores else {})
 
     perturbation: dict[str, dict] = {}
-    pert_models = {"ours": models.get(("ours", "selfsup")) if "selfsup" in modes else None,
-                   "supervised_rgb": models.get(("supervised_rgb", "rgb"))}
-    for name, ms in pert_models.items():
-        if not ms:
-            continue
-        perturbation[name] = {}
-        for town in prof.perturbation_towns:
-            mode = "selfsup" if name == "ours" else "rgb"
-            dm = None if mode == "rgb" else depth_model
-            perturbation[name][town] = {f"{x:g}": ex.evaluate(ms[0], mode, town, x, dm)["ratio_on_lane"]
-                                        for x in prof.perturbation}
+    for (c, town), by_noise in pert_args.items():
+        perturbation.setdefault(c, {})[town] = {f"{x:g}": ex.evaluate(*a)["ratio_on_lane"] for x, a in by_noise.items()}
 
     # per configuration and depth mode ("rgb" for the baselines), one entry per training seed
     training: dict[str, dict] = {}

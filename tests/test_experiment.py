@@ -342,3 +342,28 @@ def test_every_shipped_experiment_file_has_a_valid_dataset_section(name):
         for part in key.split("."):
             obj = getattr(obj, part)
         assert obj == v or (isinstance(v, list) and list(obj) == v), key
+
+
+def test_parallel_jobs_give_the_same_models_and_results_as_one_process(tmp_path):
+    """--jobs trains and evaluates in spawned worker processes; every checkpoint and every
+    figure must equal the one-process run's (same seeds, same cache keys)."""
+    import torch
+
+    from cloudaug.model.checkpoint import load_checkpoint
+    overrides = {"record_frames": 40, "episodes": 2, "eval_frames": 10, "perturbation": [0.0, 0.2],
+                 "perturbation_towns": ["town01"], "eval_towns": ["town01"], "depth_modes": ["gt_depth"],
+                 "epochs": 1, "num_points": 128, "train_seeds": [0, 1]}
+    runs = {jobs: run_experiment(None, "fast", tmp_path / f"cache{jobs}", tmp_path / f"res{jobs}", progress=False,
+                                 configs=["ours"], profile_overrides=overrides, jobs=jobs) for jobs in (1, 2)}
+    assert runs[2]["configs"] == runs[1]["configs"] and runs[2]["training"] == runs[1]["training"]
+    assert len(runs[2]["configs"]["ours"]["town01"]["gt_depth"]["starts"]) == 2
+    models = {jobs: sorted((tmp_path / f"cache{jobs}" / "models").glob("ours-gt_depth-*.pt")) for jobs in (1, 2)}
+    assert [m.name for m in models[2]] == [m.name for m in models[1]] and len(models[1]) == 2
+    for a, b in zip(models[1], models[2]):
+        wa, wb = (load_checkpoint(m)["state_dict"] for m in (a, b))
+        assert all(torch.equal(wa[k], wb[k]) for k in wa)
+    # both seeds trained in worker processes, whose log lines reach the report's log
+    assert any("train: 2 jobs, 2 processes" in line for line in runs[2]["log"])
+    assert sum("training PointNet" in line for line in runs[2]["log"]) == 2
+    with pytest.raises(CloudaugError, match="--jobs must be at least 1"):
+        run_experiment(None, "fast", tmp_path / "cache1", tmp_path / "res", progress=False, jobs=0)

@@ -17,14 +17,17 @@ import click
 @click.option("--set", "settings", multiple=True, metavar="FIELD=VALUE",
               help="Override a profile setting (repeatable), e.g. --set episodes=null (every start), "
                    "or a dataset field, e.g. --set dataset.clouds.drop_moving=false.")
+@click.option("--jobs", type=click.IntRange(min=1), default=1, show_default=True,
+              help="Processes that train the models and run the evaluations at once (each with its share of "
+                   "the cores); the results are the same for any number.")
 @click.option("--quiet", is_flag=True)
-def experiment_cmd(config_file, profile, cache, results, only, settings, quiet):
+def experiment_cmd(config_file, profile, cache, results, only, settings, jobs, quiet):
     """Run the paper's comparison table end to end in the built-in simulator."""
     from cloudaug.config import parse_override
     from cloudaug.experiment import run_experiment
 
     res = run_experiment(config_file, profile, cache, results, progress=not quiet, configs=list(only) or None,
-                         profile_overrides=dict(parse_override(s) for s in settings))
+                         profile_overrides=dict(parse_override(s) for s in settings), jobs=jobs)
     modes = next((list(v) for towns in res["configs"].values() for v in towns.values()), [])
     click.echo(f"{'ratio on lane':32s} per town, {' / '.join(modes)}")
     for c, towns in res["configs"].items():
