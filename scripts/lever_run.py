@@ -4,6 +4,7 @@
     python scripts/lever_run.py --set '{"patience": 15}' --towns town01,town02 [--seeds 0,1,2]
         [--baseline-set '{"patience": 15}'] [--dataset-set '{"trajectories.yaw_deg": [-6, 6]}']
         [--epochs N] [--record-frames N] [--cache experiment_cache] [--json docs/results/lever_patience.json]
+        [--jobs N]
 
 Uses the cache of `cloudaug experiment --config datasets/paper.yaml --profile fast` (run it
 first: the drive, the self-supervised depth network, the ours/selfsup dataset and the
@@ -14,7 +15,8 @@ start by start (cloudaug/stats.py). `--baseline-set` gives the baseline's own tr
 overrides; `--dataset-set` changes the lever's dataset (generate config values, e.g. heading
 perturbations), `--epochs` its epochs (e.g. fewer over a dataset with more samples per frame),
 `--record-frames` the length of its training drive (a longer drive of the same town,
-with its own self-supervised depth network, which its models then drive with).
+with its own self-supervised depth network, which its models then drive with). `--jobs N`
+trains and evaluates in N processes, as `cloudaug experiment --jobs` does (same results).
 """
 from __future__ import annotations
 
@@ -42,6 +44,7 @@ def main() -> None:
     ap.add_argument("--config", default="datasets/paper.yaml")
     ap.add_argument("--cache", type=Path, default=Path("experiment_cache"))
     ap.add_argument("--json", type=Path, default=None)
+    ap.add_argument("--jobs", type=int, default=1, help="processes that train and evaluate at once")
     args = ap.parse_args()
     seeds = [int(s) for s in args.seeds.split(",")]
     towns = args.towns.split(",")
@@ -64,13 +67,19 @@ def main() -> None:
                  "lever_dataset": json.loads(args.dataset_set), "lever_epochs": lever.profile.epochs,
                  "lever_record_frames": lever.profile.record_frames,
                  "seeds": seeds, "datasets": {k: str(v) for k, v in datasets.items()}, "towns": {}}
+    runs = (("baseline", base), ("lever", lever))
+    for name, ex in runs:
+        ex.prefetch("train", [(datasets[name], "ours-selfsup", s) for s in seeds], args.jobs)
+    models = {name: [ex.train(datasets[name], "ours-selfsup", s) for s in seeds] for name, ex in runs}
+    for name, ex in runs:
+        ex.prefetch("evaluate", [(m, "selfsup", t, 0.0, depth_models[name]) for t in towns for m in models[name]],
+                    args.jobs)
     for t in towns:
         scores = {}
-        for name, ex in (("baseline", base), ("lever", lever)):
-            ms = [ex.train(datasets[name], "ours-selfsup", s) for s in seeds]
+        for name, ex in runs:
             dm = depth_models[name]
             scores[name] = np.array([[e["ratio_on_lane"] for e in ex.evaluate(m, "selfsup", t, 0.0, dm)["episodes"]]
-                                     for m in ms])
+                                     for m in models[name]])
         out["towns"][t] = {"baseline": bootstrap_summary(scores["baseline"]), "lever": bootstrap_summary(scores["lever"]),
                            "lever_minus_baseline": paired_difference(scores["lever"], scores["baseline"])}
         print(t, json.dumps({k: (v["mean"], v.get("ci95")) if "mean" in v else v
