@@ -66,7 +66,8 @@ class ExperimentProfile:
     depth_modes: tuple[str, ...] = DEPTH_MODES   # which depth sources get datasets, models and evaluations
     # routes of the training drives, one drive of record_frames each, in one dataset (e.g.
     # [tour, tour_cw]: a loop in both directions, so the data hold bends of both signs);
-    # empty: one drive of the town's default recording route
+    # ROUTE@TOWN drives in another town (e.g. loop_cw@seed:21); empty: one drive of the
+    # town's default recording route
     record_routes: tuple[str, ...] = ()
     # what the report's reading checks ours against: the seed mean over every town and start,
     # and the floor for each start's mean over seeds (issue 12: 0.95 / 0.8 on the built-in
@@ -174,17 +175,19 @@ class Experiment:
         from cloudaug.sim.town import TOWNS_REVISION
         p = self.profile
         drives = []
-        for route in p.record_routes or (None,):
+        for spec in p.record_routes or (None,):
+            route, town = _route_and_town(spec, p.record_town)
             # the key holds the town and the simulator's town revision, so a drive of an older
             # town geometry is never reused
-            key = _key(p.record_frames, noise, p.seed, p.record_town, TOWNS_REVISION, *([route] if route else []),
+            key = _key(p.record_frames, noise, p.seed, town, TOWNS_REVISION, *([route] if route else []),
                        *([f"traffic={p.record_traffic}"] if p.record_traffic else []))
-            out = self.cache / "drives" / f"{name}{'-' + route if route else ''}-{key}"
+            where = "" if town == p.record_town else f"@{_town_file(town)}"
+            out = self.cache / "drives" / f"{name}{'-' + route if route else ''}{where}-{key}"
             if not (out / "gt" / "steer.txt").is_file():
-                self.say(f"recording {name} in {p.record_town}{' on ' + route if route else ''} "
+                self.say(f"recording {name} in {town}{' on ' + route if route else ''} "
                          f"({p.record_frames} frames, noise {noise}"
                          + (f", {p.record_traffic} vehicles)" if p.record_traffic else ")"))
-                record_drive(out, town=p.record_town, frames=p.record_frames, seed=p.seed, noise=noise,
+                record_drive(out, town=town, frames=p.record_frames, seed=p.seed, noise=noise,
                              route=route, overwrite=True, progress=self.progress, traffic=p.record_traffic)
             drives.append(out)
         return drives
@@ -258,7 +261,7 @@ class Experiment:
         from cloudaug.model import load_policy
         from cloudaug.sim import evaluate
         p = self.profile
-        town_file = town.replace(":", "_").replace("=", "")          # seed:3:clutter=2 -> seed_3_clutter2
+        town_file = _town_file(town)
         key = _key(p.episodes, p.eval_frames, p.seed, *([f"traffic={p.eval_traffic}"] if p.eval_traffic else []),
                    *([f"steering={p.eval_steering}"] if p.eval_steering != "dataset" else []))
         out = self.cache / "evals" / f"{model.stem}-{depth_mode}-{town_file}-{noise}-{key}.json"
@@ -283,6 +286,21 @@ class Experiment:
         os.replace(tmp, out)                  # a killed run leaves no torn cache entry
         self.eval_s[out.name] = res["wall_s"]
         return res
+
+
+def _town_file(town: str) -> str:
+    """A town name as part of a file name: seed:3:clutter=2 -> seed_3_clutter2."""
+    return town.replace(":", "_").replace("=", "")
+
+
+def _route_and_town(spec: str | None, default_town: str) -> tuple[str | None, str]:
+    """A record_routes entry, ROUTE or ROUTE@TOWN (a drive in another town than record_town),
+    as (route, canonical town name)."""
+    from cloudaug.sim.town import canonical_town_name
+    if spec is None or "@" not in spec:
+        return spec, default_town
+    route, town = spec.split("@", 1)
+    return route, canonical_town_name(town)
 
 
 def _worker_threads(threads: int) -> None:
@@ -363,10 +381,10 @@ def run_experiment(config_file: str | Path | None = None, profile: str = "fast",
         raise CloudaugError(f"experiment setting record_routes: expected a list of route names, got {prof.record_routes!r}")
     if prof.record_routes:
         from cloudaug.sim.town import build_town
-        record_town = build_town(prof.record_town)
-        for r in prof.record_routes:
+        for spec in prof.record_routes:
             try:
-                record_town.route(r)
+                route, town = _route_and_town(spec, prof.record_town)
+                build_town(town).route(route)
             except CloudaugError as e:
                 raise CloudaugError(f"experiment setting record_routes: {e}") from None
     if prof.train_overrides:

@@ -194,7 +194,14 @@ def test_record_routes_give_one_drive_per_route(tmp_path):
     assert not np.allclose(a[0, :, 2], b[0, :, 2], atol=1e-3)
     one = Experiment(dataclasses.replace(prof, record_routes=()), {}, tmp_path, progress=False).record("train", 0.0)
     assert len(one) == 1 and json.loads((one[0] / "gt" / "sim.json").read_text())["route"] == "loop_ccw"
-    for bad, match in (("tour", "list of route names"), (["loop_ccw", "figure8"], "unknown route 'figure8'")):
+    # ROUTE@TOWN: a drive in another town; the plain entry keeps record_town (and its cache key)
+    mixed = Experiment(dataclasses.replace(prof, record_routes=("loop_ccw", "loop_cw@seed:52")), {}, tmp_path,
+                       progress=False).record("train", 0.0)
+    assert mixed[0] == drives[0]
+    meta = json.loads((mixed[1] / "gt" / "sim.json").read_text())
+    assert (meta["town"], meta["route"]) == ("seed:52", "loop_cw") and ":" not in mixed[1].name
+    for bad, match in (("tour", "list of route names"), (["loop_ccw", "figure8"], "unknown route 'figure8'"),
+                       (["loop_cw@nowhere"], "nowhere"), (["figure8@seed:52"], "unknown route 'figure8'")):
         with pytest.raises(CloudaugError, match=f"record_routes: .*{match}"):
             run_experiment(None, "fast", tmp_path / "cache", tmp_path / "res", progress=False,
                            profile_overrides={"record_routes": bad})
