@@ -176,7 +176,7 @@ class Experiment:
         p = self.profile
         drives = []
         for spec in p.record_routes or (None,):
-            route, town = _route_and_town(spec, p.record_town)
+            route, town = _route_and_town(spec, p.record_town) if spec else (None, p.record_town)
             # the key holds the town and the simulator's town revision, so a drive of an older
             # town geometry is never reused
             key = _key(p.record_frames, noise, p.seed, town, TOWNS_REVISION, *([route] if route else []),
@@ -293,11 +293,11 @@ def _town_file(town: str) -> str:
     return town.replace(":", "_").replace("=", "")
 
 
-def _route_and_town(spec: str | None, default_town: str) -> tuple[str | None, str]:
+def _route_and_town(spec: str, default_town: str) -> tuple[str, str]:
     """A record_routes entry, ROUTE or ROUTE@TOWN (a drive in another town than record_town),
     as (route, canonical town name)."""
     from cloudaug.sim.town import canonical_town_name
-    if spec is None or "@" not in spec:
+    if "@" not in spec:
         return spec, default_town
     route, town = spec.split("@", 1)
     return route, canonical_town_name(town)
