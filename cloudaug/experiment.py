@@ -151,21 +151,23 @@ class Experiment:
         self.log.append(f"{stamp} {msg}")
         print(f"[experiment {stamp}] {msg}", flush=True)
 
-    def prefetch(self, stage: str, calls: list[tuple], jobs: int) -> None:
-        """Compute the cache entries of `stage` ("train", "train_rgb" or "evaluate") for every
-        argument tuple in `calls`, `jobs` processes at a time. The caller then makes the same
+    def prefetch(self, calls: list[tuple[str, tuple]], jobs: int) -> None:
+        """Compute the cache entries of `calls`, each (stage, arguments) with stage "train",
+        "train_rgb" or "evaluate", `jobs` processes at a time. The caller then makes the same
         calls in order and finds them cached, so a run's results do not depend on `jobs`."""
         if jobs <= 1 or len(calls) <= 1:
             return
         import multiprocessing
         from concurrent.futures import ProcessPoolExecutor
-        threads = max(1, (os.cpu_count() or 1) // jobs)
-        self.say(f"{stage}: {len(calls)} jobs, {min(jobs, len(calls))} processes of {threads} thread(s) each")
+        workers = min(jobs, len(calls))
+        threads = max(1, (os.cpu_count() or 1) // workers)
+        self.say(f"{len(calls)} jobs ({', '.join(sorted({stage for stage, _ in calls}))}) in {workers} processes "
+                 f"of {threads} thread(s) each")
         # spawn, not fork: a forked child of a process that has run torch's thread pool can hang
-        with ProcessPoolExecutor(min(jobs, len(calls)), mp_context=multiprocessing.get_context("spawn"),
+        with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"),
                                  initializer=_worker_threads, initargs=(threads,)) as pool:
             state = (self.profile, self.dataset_values, self.cache)
-            for log in pool.map(_prefetch_one, [(state, stage, args) for args in calls]):
+            for log in pool.map(_prefetch_one, [(state, stage, args) for stage, args in calls]):
                 self.log.extend(log)
 
     # -- stages -----------------------------------------------------------------
@@ -430,8 +432,8 @@ def run_experiment(config_file: str | Path | None = None, profile: str = "fast",
     # models[(config, depth mode)] = one checkpoint per training seed; RGB baselines under mode "rgb"
     train_args = {key: [(ds, f"{key[0]}-{key[1]}", s) for s in seeds] for key, ds in datasets.items()}
     rgb_args = {(c, "rgb"): [(rgb_drives[c], c, s) for s in seeds] for c in rgb_chosen}
-    ex.prefetch("train", [a for args in train_args.values() for a in args], jobs)
-    ex.prefetch("train_rgb", [a for args in rgb_args.values() for a in args], jobs)
+    ex.prefetch([("train", a) for args in train_args.values() for a in args]
+                + [("train_rgb", a) for args in rgb_args.values() for a in args], jobs)
     models: dict[tuple[str, str], list[Path]] = {
         **{key: [ex.train(*a) for a in args] for key, args in train_args.items()},
         **{key: [ex.train_rgb(*a) for a in args] for key, args in rgb_args.items()}}
@@ -446,9 +448,9 @@ def run_experiment(config_file: str | Path | None = None, profile: str = "fast",
     pert_models = {"ours": ("selfsup", depth_model), "supervised_rgb": ("rgb", None)}
     pert_args = {(c, town): {x: (models[(c, mode)][0], mode, town, x, dm) for x in prof.perturbation}
                  for c, (mode, dm) in pert_models.items() if (c, mode) in models for town in prof.perturbation_towns}
-    ex.prefetch("evaluate", [a for c in [*chosen, *rgb_chosen] for t in prof.eval_towns for mode in modes
-                             for a in eval_args(c, mode, t)]
-                + [a for by_noise in pert_args.values() for a in by_noise.values()], jobs)
+    ex.prefetch([("evaluate", a) for c in [*chosen, *rgb_chosen] for t in prof.eval_towns for mode in modes
+                 for a in eval_args(c, mode, t)]
+                + [("evaluate", a) for by_noise in pert_args.values() for a in by_noise.values()], jobs)
 
     def starts(c: str, mode: str, town: str) -> np.ndarray:
         """(seeds, starts) ratios on lane of configuration c."""

@@ -69,10 +69,10 @@ def main() -> None:
                  "seeds": seeds, "datasets": {k: str(v) for k, v in datasets.items()}, "towns": {}}
     runs = (("baseline", base), ("lever", lever))
     for name, ex in runs:
-        ex.prefetch("train", [(datasets[name], "ours-selfsup", s) for s in seeds], args.jobs)
+        ex.prefetch([("train", (datasets[name], "ours-selfsup", s)) for s in seeds], args.jobs)
     models = {name: [ex.train(datasets[name], "ours-selfsup", s) for s in seeds] for name, ex in runs}
     for name, ex in runs:
-        ex.prefetch("evaluate", [(m, "selfsup", t, 0.0, depth_models[name]) for t in towns for m in models[name]],
+        ex.prefetch([("evaluate", (m, "selfsup", t, 0.0, depth_models[name])) for t in towns for m in models[name]],
                     args.jobs)
     for t in towns:
         scores = {}

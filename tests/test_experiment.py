@@ -370,7 +370,7 @@ def test_parallel_jobs_give_the_same_models_and_results_as_one_process(tmp_path)
         wa, wb = (load_checkpoint(m)["state_dict"] for m in (a, b))
         assert all(torch.equal(wa[k], wb[k]) for k in wa)
     # both seeds trained in worker processes, whose log lines reach the report's log
-    assert any("train: 2 jobs, 2 processes" in line for line in runs[2]["log"])
+    assert any("2 jobs (train) in 2 processes" in line for line in runs[2]["log"])
     assert sum("training PointNet" in line for line in runs[2]["log"]) == 2
     with pytest.raises(CloudaugError, match="--jobs must be at least 1"):
         run_experiment(None, "fast", tmp_path / "cache1", tmp_path / "res", progress=False, jobs=0)
