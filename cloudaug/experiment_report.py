@@ -29,7 +29,8 @@ def _plot_perturbation(result: dict, out: Path) -> None:
     ax.set_ylabel("ratio on lane")
     ax.set_ylim(0, 1.02)
     ax.grid(alpha=0.3)
-    ax.legend(fontsize=8)
+    if result["perturbation"]:            # none without the selfsup or RGB models it drives
+        ax.legend(fontsize=8)
     fig.tight_layout()
     fig.savefig(out)
     plt.close(fig)
