@@ -155,6 +155,8 @@ class Experiment:
         """Compute the cache entries of `calls`, each (stage, arguments) with stage "train",
         "train_rgb" or "evaluate", `jobs` processes at a time. The caller then makes the same
         calls in order and finds them cached, so a run's results do not depend on `jobs`."""
+        # one job per cache entry: the perturbation study's noise-0 run can be a main evaluation
+        calls = list(dict.fromkeys(calls))
         if jobs <= 1 or len(calls) <= 1:
             return
         import multiprocessing

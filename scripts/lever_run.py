@@ -71,15 +71,14 @@ def main() -> None:
     for name, ex in runs:
         ex.prefetch([("train", (datasets[name], "ours-selfsup", s)) for s in seeds], args.jobs)
     models = {name: [ex.train(datasets[name], "ours-selfsup", s) for s in seeds] for name, ex in runs}
+    evals = {(name, t): [(m, "selfsup", t, 0.0, depth_models[name]) for m in models[name]]
+             for name, _ in runs for t in towns}
     for name, ex in runs:
-        ex.prefetch([("evaluate", (m, "selfsup", t, 0.0, depth_models[name])) for t in towns for m in models[name]],
-                    args.jobs)
+        ex.prefetch([("evaluate", a) for t in towns for a in evals[(name, t)]], args.jobs)
     for t in towns:
         scores = {}
         for name, ex in runs:
-            dm = depth_models[name]
-            scores[name] = np.array([[e["ratio_on_lane"] for e in ex.evaluate(m, "selfsup", t, 0.0, dm)["episodes"]]
-                                     for m in models[name]])
+            scores[name] = np.array([[e["ratio_on_lane"] for e in ex.evaluate(*a)["episodes"]] for a in evals[(name, t)]])
         out["towns"][t] = {"baseline": bootstrap_summary(scores["baseline"]), "lever": bootstrap_summary(scores["lever"]),
                            "lever_minus_baseline": paired_difference(scores["lever"], scores["baseline"])}
         print(t, json.dumps({k: (v["mean"], v.get("ci95")) if "mean" in v else v

@@ -374,3 +374,8 @@ def test_parallel_jobs_give_the_same_models_and_results_as_one_process(tmp_path)
     assert sum("training PointNet" in line for line in runs[2]["log"]) == 2
     with pytest.raises(CloudaugError, match="--jobs must be at least 1"):
         run_experiment(None, "fast", tmp_path / "cache1", tmp_path / "res", progress=False, jobs=0)
+    # the same call twice is one job: nothing to spread over processes, so none start
+    from cloudaug.experiment import Experiment
+    ex = Experiment(PROFILES["fast"], {}, tmp_path / "cache1", progress=False)
+    ex.prefetch([("evaluate", (models[1][0], "gt_depth", "town01", 0.0, None))] * 2, jobs=2)
+    assert ex.log == []
